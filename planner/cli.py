@@ -313,6 +313,10 @@ def _add_plan(sub) -> None:
                    help="keep |J5| at least this, away from the wrist singularity (default 10)")
     g.add_argument("--smooth", type=float, default=1.5, metavar="MM",
                    help="tool-axis smoothing length along the path (mm, 0 = none; default 1.5)")
+    g.add_argument("--smooth-turn", type=float, default=2.0, metavar="MM",
+                   help="tool-axis turn-rate smoothing length: evens out how fast the axis turns "
+                        "along the path, which the wrist must accelerate through (mm, 0 = none; "
+                        "default 2)")
     g.add_argument("--orient", choices=("optimize", "clip", "seed"), default="optimize",
                    help="optimize (default); clip: normal clipped to the tilt cone, no smoothing; "
                         "seed: the seed's rotation about the bed x axis")
@@ -353,6 +357,7 @@ def _run_plan(args, console: Console) -> int:
     opts = PlanOptions(
         orient=OrientOptions(max_tilt_deg=args.max_tilt, joint_margin_deg=args.joint_margin,
                              wrist_margin_deg=args.wrist_margin, smooth_mm=args.smooth,
+                             curve_mm=args.smooth_turn,
                              method=args.orient, place=args.place),
         normals=_normal_options(args), cell=args.cell, robot=args.robot, tool=args.tool,
         speed_mm_s=args.speed, speed_scale=args.speed_scale, vel_scale=args.vel_scale,

@@ -30,7 +30,8 @@ from .errors import InputError
 from .orient_axis import (arc_steps_mm, axis_rate_deg_mm, clip_tilt_vector, plan_axes,
                           seed_axes_rotation, smooth_along_runs, tilt_deg, tilt_vector,
                           tool_rotation)
-from .orient_spin import (Limits, center_joints_in_limits, choose_branches, flange_targets,
+from .orient_spin import (Limits, center_joints_in_limits, choose_branches, continue_runs,
+                          flange_targets,
                           group_bounds, node_cost, pick_stations, score_deg, sweep_scores,
                           unwrap_groups, viterbi_spin)
 from .progress import Progress
@@ -47,12 +48,17 @@ class OrientOptions:
     joint_margin_deg: float = 5.0       # keep this far from every joint limit
     wrist_margin_deg: float = 10.0      # keep |q5| at least this
     smooth_mm: float = 1.5              # axis smoothing length along the path (0 = none)
+    curve_mm: float = 2.0               # axis curvature smoothing length (0 = none): evens out
+                                        # the turn rate, which the wrist must accelerate through
     method: str = "optimize"            # optimize | clip | seed
     place: str = "center"               # center | gcode | X,Y (mm)
     n_spins: int = 12                   # candidate spins of the sweep (evenly over 360 deg)
     station_mm: float = 5.0             # arc length between sweep stations
     max_stations_per_run: int = 2000
     comfort_deg: float = 15.0           # margins below this (beyond the required) cost in the DP
+    wrist_comfort_deg: float = 45.0     # |q5| below this costs in the DP (a bent wrist moves less)
+    wrist_weight: float = 0.05          # ... this much per deg^2 of shortfall and (deg/mm)^2 of
+                                        # the run's mean tool turn rate (planar runs: no cost)
     spin_weight: float = 20.0           # DP cost of a spin change: weight * dspin^2 / ds_mm
     spin_smooth_mm: float = 3.0         # spin smoothing length after the DP
     refine: bool = True
@@ -70,6 +76,9 @@ class OrientOptions:
             raise InputError(f"--max-tilt must be between 0 and 90 deg, not {self.max_tilt_deg}")
         if self.joint_margin_deg < 0 or self.wrist_margin_deg < 0:
             raise InputError("joint and wrist margins must not be negative")
+        for name, flag in (("smooth_mm", "--smooth"), ("curve_mm", "--smooth-turn")):
+            if not 0 <= getattr(self, name) < np.inf:
+                raise InputError(f"{flag} must be a number of mm >= 0, not {getattr(self, name)}")
         if self.n_spins < 1 or self.window < 3 or not 0 <= self.overlap < self.window - 1:
             raise InputError("orientation sweep/window settings out of range")
 
@@ -192,7 +201,8 @@ def _ik_branch(cell, xyz_m: np.ndarray, R: np.ndarray, branch: np.ndarray,
 def _finish_joints(q: np.ndarray, group: np.ndarray, lim: Limits) -> np.ndarray:
     """Continuous joints along each run, each run moved by 2*pi*k to sit best inside limits."""
     q = unwrap_groups(q, group)
-    return center_joints_in_limits(q, group, lim.lower, lim.upper)
+    q = center_joints_in_limits(q, group, lim.lower, lim.upper)
+    return continue_runs(q, group, lim.lower, lim.upper, np.radians(15.0))
 
 
 def _slack_deg(q: np.ndarray, lim: Limits) -> np.ndarray:
@@ -245,7 +255,9 @@ def _spin_stage(cell, opts: OrientOptions, lim: Limits, xyz_m, axis, group, ds, 
     """Stations, sweep, per-run branch and spin (continuous, per point)."""
     spins = np.linspace(-np.pi, np.pi, opts.n_spins, endpoint=False)
     st = pick_stations(s_mm, group, opts.station_mm, opts.max_stations_per_run)
-    score = sweep_scores(kin, cell, xyz_m[st], axis[st], spins, lim)      # (S, K, 8)
+    use_wrist = opts.wrist_weight > 0 and opts.wrist_comfort_deg > 0 and not fixed_spin
+    wrist = np.empty((len(st), len(spins), 8), np.float32) if use_wrist else None
+    score = sweep_scores(kin, cell, xyz_m[st], axis[st], spins, lim, wrist_deg=wrist)  # (S, K, 8)
     sgroup = group[st]
     if fixed_spin:
         # one spin for the whole run: the (spin, branch) with the best worst-station margin
@@ -268,7 +280,18 @@ def _spin_stage(cell, opts: OrientOptions, lim: Limits, xyz_m, axis, group, ds, 
     ds_st = np.zeros(len(st))
     ds_st[1:] = np.diff(s_mm[st])
     ds_st[np.concatenate(([True], sgroup[1:] != sgroup[:-1]))] = 0.0
-    k = viterbi_spin(node_cost(sc, opts.comfort_deg), ds_st, sgroup, spins, opts.spin_weight)
+    wr = weight = None
+    if use_wrist:
+        wr = np.take_along_axis(wrist, b_st[:, None, None], axis=2)[:, :, 0]
+        # the wrist only matters where the tool axis turns along the run: weight by the run's
+        # mean turn rate squared (planar runs keep the margin-only cost)
+        gst, glen = group_bounds(group)
+        turn = axis_rate_deg_mm(axis, ds) * ds
+        run_len = np.add.reduceat(ds, gst)
+        rate = np.add.reduceat(turn, gst) / np.maximum(run_len, 1e-9)
+        weight = opts.wrist_weight * np.repeat(rate ** 2, lengths)[:, None]
+    cost = node_cost(sc, opts.comfort_deg, wr, opts.wrist_comfort_deg, weight)
+    k = viterbi_spin(cost, ds_st, sgroup, spins, opts.spin_weight)
     spin_st = unwrap_groups(spins[k], sgroup)
     spin = _interp_by_group(s_mm, group, st, spin_st)
     if opts.spin_smooth_mm > 0:
@@ -409,7 +432,8 @@ def _plan_block(cell, opts: OrientOptions, lim: Limits, xyz_mm, n, group, stage_
         axis = R[:, :, 2]
     else:
         smooth = opts.smooth_mm if opts.method == "optimize" else 0.0
-        axis, _ = plan_axes(n, xyz_mm, group, opts.max_tilt_deg, smooth)
+        curve = opts.curve_mm if opts.method == "optimize" else 0.0
+        axis, _ = plan_axes(n, xyz_mm, group, opts.max_tilt_deg, smooth, curve)
     t1 = time.perf_counter()
     stage_s["axis"] += t1 - t
 

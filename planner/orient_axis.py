@@ -59,20 +59,25 @@ def arc_steps_mm(xyz_mm: np.ndarray, group: np.ndarray) -> np.ndarray:
 
 def smooth_along_runs(values: np.ndarray, ds_mm: np.ndarray, group: np.ndarray,
                       length_mm: float, weight: np.ndarray | None = None,
-                      min_step_mm: float = 1e-3) -> np.ndarray:
-    """Minimise  sum_i w_i |x_i - v_i|^2 + L^2 sum_edges |x_i - x_{i-1}|^2 / ds  per group.
+                      min_step_mm: float = 1e-3, curve_mm: float = 0.0) -> np.ndarray:
+    """Minimise  sum_i w_i |x_i - v_i|^2 + L^2 sum_edges |x_i - x_{i-1}|^2 / ds
+                 + C^4 sum_interior |x''_i|^2 h_i  per group.
 
     w_i is the arc length a point stands for (half its two steps), so the result does not depend on
-    how densely the slicer sampled the path. `values` (N,k); one banded solve for all groups.
+    how densely the slicer sampled the path. The curvature term (C = curve_mm, x'' the divided
+    second difference, h_i the half sum of its two steps) penalises changes of the rate dx/ds: it
+    keeps a steady turn as it is and removes the wobble that the robot's wrist would have to
+    accelerate through; without it (C = 0) the result is a convex combination of the values.
+    `values` (N,k); one banded solve for all groups.
     """
     v = np.asarray(values, float)
     n = len(v)
-    if n == 0 or length_mm <= 0:
+    if n == 0 or (length_mm <= 0 and curve_mm <= 0):
         return v.copy()
     same = np.zeros(n, bool)
     same[1:] = group[1:] == group[:-1]
     step = np.maximum(ds_mm, min_step_mm)
-    c = np.where(same, length_mm ** 2 / step, 0.0)     # coupling of edge (i-1, i), c[0] = 0
+    c = np.where(same, max(length_mm, 0.0) ** 2 / step, 0.0)  # coupling of edge (i-1, i), c[0] = 0
     w = np.zeros(n)
     half = 0.5 * np.where(same, step, 0.0)
     w += half
@@ -82,16 +87,44 @@ def smooth_along_runs(values: np.ndarray, ds_mm: np.ndarray, group: np.ndarray,
         w = w * weight
     cn = np.zeros(n)
     cn[:-1] = c[1:]                                      # coupling to the next point
-    ab = np.zeros((3, n))
-    ab[0, 1:] = -c[1:]                                   # super-diagonal
-    ab[1] = w + c + cn
-    ab[2, :-1] = -c[1:]                                  # sub-diagonal
+    ab = np.zeros((5, n))                                # bands +2 .. -2 (solve_banded layout)
+    ab[1, 1:] = -c[1:]
+    ab[2] = w + c + cn
+    ab[3, :-1] = -c[1:]
+    if curve_mm > 0 and n > 2:
+        # divided second difference at interior point i: a x_{i-1} + b x_i + e x_{i+1}
+        # (the curvature steps have a coarser floor: a zero-length move must not dominate)
+        h = np.maximum(ds_mm, max(min_step_mm, 0.05 * curve_mm))
+        inner = np.zeros(n, bool)
+        inner[1:-1] = same[1:-1] & same[2:]
+        h0 = h
+        h1 = np.zeros(n)
+        h1[:-1] = h[1:]
+        hm = np.where(inner, 0.5 * (h0 + h1), 1.0)
+        a = np.where(inner, 1.0 / (h0 * hm), 0.0)
+        e = np.where(inner, 1.0 / (np.where(inner, h1, 1.0) * hm), 0.0)
+        b = -(a + e)
+        r = np.where(inner, curve_mm ** 4 * hm, 0.0)
+        # r (a, b, e)^T (a, b, e) added at rows/cols (i-1, i, i+1)
+        ra, rb, re_ = r * a, r * b, r * e
+        ab[2, :-1] += (ra * a)[1:]
+        ab[2] += rb * b
+        ab[2, 1:] += (re_ * e)[:-1]
+        up1 = np.zeros(n)                                # M[j, j+1]
+        up1[:-1] += (ra * b)[1:]
+        up1 += rb * e
+        up2 = np.zeros(n)                                # M[j, j+2]
+        up2[:-1] += (ra * e)[1:]
+        ab[1, 1:] += up1[:-1]
+        ab[3, :-1] += up1[:-1]
+        ab[0, 2:] += up2[:-2]
+        ab[4, :-2] += up2[:-2]
     rhs = v * w[:, None] if v.ndim == 2 else v * w
-    return solve_banded((1, 1), ab, rhs, check_finite=False)
+    return solve_banded((2, 2), ab, rhs, check_finite=False)
 
 
 def plan_axes(normal: np.ndarray, xyz_mm: np.ndarray, group: np.ndarray, max_tilt_deg: float,
-              smooth_mm: float) -> tuple[np.ndarray, np.ndarray]:
+              smooth_mm: float, curve_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Tool axis per point: d* clipped to the cone and smoothed along each run.
 
     Two banded solves. The first smooths the clipped wanted tilt vectors, which gives every
@@ -103,16 +136,16 @@ def plan_axes(normal: np.ndarray, xyz_mm: np.ndarray, group: np.ndarray, max_til
     Returns (axis (N,3), mask of points whose d* is outside the cone)."""
     tmax = np.radians(max_tilt_deg)
     p0, clipped = clip_tilt_vector(tilt_vector(-np.asarray(normal, float)), tmax)
-    if smooth_mm <= 0 or len(p0) == 0:
+    if (smooth_mm <= 0 and curve_mm <= 0) or len(p0) == 0:
         return axis_from_tilt_vector(p0), clipped
     ds = arc_steps_mm(xyz_mm, group)
-    p1 = smooth_along_runs(p0, ds, group, smooth_mm)
+    p1 = smooth_along_runs(p0, ds, group, smooth_mm, curve_mm=curve_mm)
     target = p0.copy()
     r1 = np.hypot(p1[:, 0], p1[:, 1])
     keep_az = clipped & (r1 > 1e-9)
     target[keep_az] = p1[keep_az] * (tmax / r1[keep_az])[:, None]
     weight = np.where(clipped, 1e9, 1.0)
-    p = smooth_along_runs(target, ds, group, smooth_mm, weight=weight)
+    p = smooth_along_runs(target, ds, group, smooth_mm, weight=weight, curve_mm=curve_mm)
     p, _ = clip_tilt_vector(p, tmax)                     # rounding only
     r = np.hypot(p[:, 0], p[:, 1])
     on = clipped & (r > 1e-12)

@@ -74,8 +74,9 @@ def flange_targets(cell, xyz_m: np.ndarray, R_wobj: np.ndarray) -> np.ndarray:
 
 
 def sweep_scores(kin, cell, xyz_m: np.ndarray, axis: np.ndarray, spins: np.ndarray, lim: Limits,
-                 chunk: int = 16384) -> np.ndarray:
-    """Score (S, K, 8) float32 for S stations, K candidate spins, all IK branches."""
+                 chunk: int = 16384, wrist_deg: np.ndarray | None = None) -> np.ndarray:
+    """Score (S, K, 8) float32 for S stations, K candidate spins, all IK branches; with
+    `wrist_deg` (S, K, 8) float32 given, |q5| (deg) of every candidate goes there too."""
     S, K = len(xyz_m), len(spins)
     out = np.empty((S, K, 8), np.float32)
     per = max(1, chunk // max(K, 1))
@@ -84,6 +85,8 @@ def sweep_scores(kin, cell, xyz_m: np.ndarray, axis: np.ndarray, spins: np.ndarr
         R = tool_rotation(axis[a:b], np.broadcast_to(spins, (b - a, K)))
         T = flange_targets(cell, np.broadcast_to(xyz_m[a:b, None, :], (b - a, K, 3)), R)
         q = kin.ik(cell.robot, T.reshape(-1, 4, 4)).reshape(b - a, K, -1, 6)
+        if wrist_deg is not None:
+            wrist_deg[a:b] = np.degrees(np.abs(q[..., 4]))
         out[a:b] = score_deg(q, lim)
     return out
 
@@ -171,11 +174,22 @@ def viterbi_spin(cost: np.ndarray, ds_mm: np.ndarray, sgroup: np.ndarray, spins:
     return choice
 
 
-def node_cost(score: np.ndarray, comfort_deg: float) -> np.ndarray:
-    """Zero above the comfort margin, quadratic below it, +BIG where infeasible."""
+def node_cost(score: np.ndarray, comfort_deg: float, wrist_deg: np.ndarray | None = None,
+              wrist_comfort_deg: float = 0.0, wrist_weight: float | np.ndarray = 0.0) -> np.ndarray:
+    """Zero above the comfort margin, quadratic below it, +BIG where infeasible; plus, with
+    wrist_deg (|q5|) given, wrist_weight (a number, or one per station broadcast over the
+    candidates) x the squared shortfall of |q5| under wrist_comfort_deg.
+
+    The wrist term is about speed, not reach: near q5 = 0 axes 4 and 6 turn against each other by
+    about 1/sin|q5| per degree of tool turn, so a spin that bends the wrist more leaves the axes
+    less to accelerate when the tool axis changes along the path."""
     s = np.where(np.isfinite(score), score, -1e3).astype(np.float64)
     short = np.maximum(comfort_deg - s, 0.0)
-    return short ** 2 + np.where(s < 0, BIG, 0.0)
+    cost = short ** 2 + np.where(s < 0, BIG, 0.0)
+    if wrist_deg is not None:
+        w = np.where(np.isfinite(wrist_deg), wrist_deg, 0.0).astype(np.float64)
+        cost += wrist_weight * np.maximum(wrist_comfort_deg - w, 0.0) ** 2
+    return cost
 
 
 def unwrap_groups(x: np.ndarray, group: np.ndarray) -> np.ndarray:
@@ -217,3 +231,31 @@ def center_joints_in_limits(q: np.ndarray, group: np.ndarray, lower: np.ndarray,
     best_k = np.where(np.isfinite(best_s), best_k, 0)
     sizes = np.diff(np.concatenate((starts, [len(q)])))
     return q + 2 * np.pi * np.repeat(best_k, sizes, axis=0)
+
+
+def continue_runs(q: np.ndarray, group: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                  keep_rad: float) -> np.ndarray:
+    """Place each run's joints (already centred) at the 2*pi turn that continues the run before it,
+    where that keeps at least keep_rad inside the limits.
+
+    Centring each run on its own can put one run's axis 4 at +179 deg and the next at -179 deg
+    (both centred equally well in a +-400 deg range): the travel between them would have to
+    turn the wrist a full turn. Turns are chained over the runs in one pass (cumulative sums);
+    a run whose chained turn would crowd a limit keeps its centred one."""
+    starts, lengths = group_bounds(group)
+    if len(starts) < 2:
+        return q
+    lasts = starts + lengths - 1
+    two_pi = 2 * np.pi
+    q_first, q_last = q[starts], q[lasts]
+    with np.errstate(invalid="ignore"):
+        rel = np.rint((q_last[:-1] - q_first[1:]) / two_pi)           # (R-1, 6)
+    rel = np.nan_to_num(rel)
+    chain = np.concatenate((np.zeros((1, q.shape[1])), np.cumsum(rel, axis=0)))   # (R, 6)
+    qmin = np.minimum.reduceat(np.where(np.isfinite(q), q, np.inf), starts, axis=0)
+    qmax = np.maximum.reduceat(np.where(np.isfinite(q), q, -np.inf), starts, axis=0)
+    moved = chain != 0
+    slack = np.minimum(qmin + two_pi * chain - lower, upper - qmax - two_pi * chain)
+    use = moved & (slack >= keep_rad)
+    k = np.where(use, chain, 0.0)
+    return q + two_pi * np.repeat(k, lengths, axis=0)

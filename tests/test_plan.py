@@ -189,7 +189,13 @@ def test_rapid_program_replays_the_trajectory(example_plan):
     assert np.degrees(angle).max() <= 0.01
     robot = kin.load_robot(rep["cell"]["robot"])
     q = np.radians(np.stack([t[f"q{k}"] for k in range(1, 7)], 1))
-    assert (mv.conf[cart] == kin.confdata(robot, q[cart])).all()
+    # the CSV prints joints to 1e-4 deg: a joint that close to a quadrant boundary (q1 = 0 on the
+    # robot's x axis, q6 = 0 at spin 0) may round to the other quadrant; anywhere else they agree
+    differ = (mv.conf[cart] != kin.confdata(robot, q[cart]))[:, :3]
+    quad = np.degrees(q[cart][:, [0, 3, 5]])
+    on_edge = np.abs(quad - 90.0 * np.round(quad / 90.0)) <= 1e-4
+    assert not (differ & ~on_edge).any()
+    assert (mv.conf[cart][:, 3] == kin.confdata(robot, q[cart])[:, 3]).all()
     ext = t["extrude"] == 1
     planned = np.diff(t["t"])[ext[1:]].sum()
     assert abs(np.nansum(mv.t_s[ext]) - planned) <= 1e-3 * planned

@@ -41,6 +41,7 @@ class PlanOptions:
     speed_scale: float = 1.0            # multiplies every G-code feed
     vel_scale: float | None = None      # fraction of datasheet joint speeds (None: the cell's)
     tcp_acc_mm_s2: float = 2000.0       # tangential TCP acceleration on extrusion runs
+    acc_scale: float = 1.0              # multiplies the cell's joint accelerations
     lift_mm: float = 2.0                # travel clearance above the printed part nearby
     max_lines: int = 20000              # RAPID lines per module before splitting
     extruder: str = "ao"                # ao | triggspeed | do | none
@@ -52,7 +53,8 @@ class PlanOptions:
         if self.extruder not in EXTRUDERS:
             raise InputError(f"--extruder must be one of {', '.join(EXTRUDERS)}")
         # `not 0 < x < inf` also refuses NaN, which every comparison lets through
-        for name, flag in (("speed_scale", "--speed-scale"), ("tcp_acc_mm_s2", "--tcp-acc")):
+        for name, flag in (("speed_scale", "--speed-scale"), ("tcp_acc_mm_s2", "--tcp-acc"),
+                           ("acc_scale", "--acc-scale")):
             if not 0 < getattr(self, name) < np.inf:
                 raise InputError(f"{flag} must be a positive number, not {getattr(self, name)}")
         if self.speed_mm_s is not None and not 0 < self.speed_mm_s < np.inf:
@@ -108,7 +110,7 @@ def tcp_ik(cell: Cell, xyz_m: np.ndarray, quat_wxyz: np.ndarray, q_near: np.ndar
 def timing_setup(cell: Cell, opts: PlanOptions = PlanOptions()) -> tuple[TimingLimits, TravelSpec]:
     """The timing stage's limits and travel callables for a cell and plan options."""
     limits = TimingLimits(
-        vel_rad_s=cell.robot.vel_rad_s, acc_rad_s2=cell.acc_rad_s2,
+        vel_rad_s=cell.robot.vel_rad_s, acc_rad_s2=cell.acc_rad_s2 * opts.acc_scale,
         tcp_acc_m_s2=opts.tcp_acc_mm_s2 * 1e-3, speed_scale=opts.speed_scale,
         vel_scale=cell.vel_scale if opts.vel_scale is None else opts.vel_scale,
         feed_override_m_s=None if opts.speed_mm_s is None else opts.speed_mm_s * 1e-3)
@@ -201,7 +203,7 @@ def _limits(res: PlanResult) -> dict:
         "wrist_margin_deg": o.orient.wrist_margin_deg,
         "joint_limits_deg": np.degrees(np.stack([rob.lower_rad, rob.upper_rad], 1)).tolist(),
         "joint_speed_deg_s": np.degrees(rob.vel_rad_s * vel_scale).tolist(),
-        "joint_acc_deg_s2": np.degrees(res.cell.acc_rad_s2).tolist(),
+        "joint_acc_deg_s2": np.degrees(res.cell.acc_rad_s2 * o.acc_scale).tolist(),
         "tcp_acc_mm_s2": o.tcp_acc_mm_s2,
         "speed_mm_s": o.speed_mm_s,
         "speed_scale": o.speed_scale,

@@ -287,6 +287,7 @@ def test_one_segment_file_plans_and_deposits_its_filament(tmp_path):
     (["--speed", "inf"], "--speed"), (["--speed", "0"], "--speed"),
     (["--speed-scale", "nan"], "--speed-scale"), (["--speed-scale", "inf"], "--speed-scale"),
     (["--tcp-acc", "inf"], "--tcp-acc"), (["--tcp-acc", "0"], "--tcp-acc"),
+    (["--acc-scale", "0"], "--acc-scale"), (["--acc-scale", "nan"], "--acc-scale"),
     (["--vel-scale", "nan"], "--vel-scale"), (["--vel-scale", "1.5"], "--vel-scale"),
 ])
 def test_bad_timing_options_exit_2_one_line(tmp_path, capsys, args, message):
@@ -295,6 +296,26 @@ def test_bad_timing_options_exit_2_one_line(tmp_path, capsys, args, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("nps: error:") and message in err[0]
     assert not (tmp_path / "out").exists()
+
+
+def test_acc_scale_gives_the_robot_its_real_accelerations(tmp_path):
+    """A lab that measured its robot sets the axis accelerations with one flag: the report
+    states them, the joints stay within them, and a sharper-cornered plan holds its feed more."""
+    src = DATA / "stock-slic3r" / "wing.gcode"
+    if not src.exists():
+        pytest.skip(f"{src} not present")
+    out = {}
+    for scale in (1.0, 2.0):
+        d = tmp_path / f"x{scale:g}"
+        assert main(["-q", "plan", str(src), "-o", str(d), "--no-rapid", "--acc-scale", str(scale)]) == 0
+        out[scale] = json.loads((d / "wing_report.json").read_text())
+    acc1 = np.array(out[1.0]["limits"]["joint_acc_deg_s2"])
+    acc2 = np.array(out[2.0]["limits"]["joint_acc_deg_s2"])
+    assert np.allclose(acc2, 2 * acc1)
+    f1 = out[1.0]["metrics"]["timing"]["speed_within_2pct_fraction"]
+    f2 = out[2.0]["metrics"]["timing"]["speed_within_2pct_fraction"]
+    assert f2 >= f1 + 0.01
+    assert out[2.0]["metrics"]["timing"]["cycle_s"] < out[1.0]["metrics"]["timing"]["cycle_s"]
 
 
 def test_zero_feed_is_an_error_at_its_gcode_line(tmp_path, capsys):

@@ -3,9 +3,13 @@
 The wanted axis is d* = -n. Axes are handled as a *tilt vector* p = tilt * (cos az, sin az): the
 azimuthal-equidistant chart around -wobj z. In that chart the tilt cone is the disc |p| <= max_tilt
 (convex), clipping is a radial projection, and smoothing is linear. The smoother solves, per
-extrusion run, the discretised functional  int |p - p0|^2 ds + L^2 int |dp/ds|^2 ds : a tridiagonal
-(M-matrix) system whose solution is a convex combination of the p0 (it never leaves a convex set
-holding them). All runs are solved in one banded solve, decoupled by zero coupling at run borders.
+extrusion run, the discretised functional
+    int |p - p0|^2 ds + L^2 int |dp/ds|^2 ds + C^4 int |d2p/ds2|^2 ds
+in one banded solve for all runs, decoupled at run borders. The first-order term alone gives a
+tridiagonal M-matrix whose solution is a convex combination of the p0 (it never leaves a convex set
+holding them). The curvature term (C > 0) evens out the rate at which the axis turns, which is what
+the wrist has to accelerate through at speed; it can overshoot a little where the wanted axis
+bends sharply, so the result is projected back into the cone afterwards.
 """
 from __future__ import annotations
 
@@ -131,8 +135,9 @@ def plan_axes(normal: np.ndarray, xyz_mm: np.ndarray, group: np.ndarray, max_til
     point whose d* is outside the cone a smooth azimuth. Those points are then held (by a weight
     that makes them Dirichlet conditions) on the cone boundary at that azimuth, and the second
     solve smooths the rest against them: the axis reaches the boundary over a smoothing length
-    rather than in one step, even next to an isolated outlier normal. Both solutions are convex
-    combinations of points of the disc, so no point leaves the cone.
+    rather than in one step, even next to an isolated outlier normal. Without the curvature term
+    both solutions are convex combinations of points of the disc, so no point leaves the cone; with
+    it a point may overshoot slightly and is projected back onto the cone.
     Returns (axis (N,3), mask of points whose d* is outside the cone)."""
     tmax = np.radians(max_tilt_deg)
     p0, clipped = clip_tilt_vector(tilt_vector(-np.asarray(normal, float)), tmax)
@@ -146,7 +151,7 @@ def plan_axes(normal: np.ndarray, xyz_mm: np.ndarray, group: np.ndarray, max_til
     target[keep_az] = p1[keep_az] * (tmax / r1[keep_az])[:, None]
     weight = np.where(clipped, 1e9, 1.0)
     p = smooth_along_runs(target, ds, group, smooth_mm, weight=weight, curve_mm=curve_mm)
-    p, _ = clip_tilt_vector(p, tmax)                     # rounding only
+    p, _ = clip_tilt_vector(p, tmax)                     # rounding, or a curvature overshoot
     r = np.hypot(p[:, 0], p[:, 1])
     on = clipped & (r > 1e-12)
     p[on] *= (tmax / r[on])[:, None]                     # exactly on the boundary

@@ -88,12 +88,13 @@ def test_axis_stage_stays_in_cone_and_clipped_points_on_boundary():
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     xyz = np.cumsum(rng.uniform(0.1, 1.0, size=(3000, 3)), axis=0)
     group = np.repeat(np.arange(30), 100)
-    axis, clipped = plan_axes(n, xyz, group, MAX_TILT, smooth_mm=2.0)
-    tilt = np.degrees(np.arccos(-axis[:, 2]))
-    assert tilt.max() <= MAX_TILT + 1e-9
-    assert clipped.sum() > 100
-    assert np.abs(tilt[clipped] - MAX_TILT).max() < 1e-9
-    assert np.abs(np.linalg.norm(axis, axis=1) - 1).max() < 1e-12
+    for curve in (0.0, 2.0):
+        axis, clipped = plan_axes(n, xyz, group, MAX_TILT, smooth_mm=2.0, curve_mm=curve)
+        tilt = np.degrees(np.arccos(-axis[:, 2]))
+        assert tilt.max() <= MAX_TILT + 1e-9
+        assert clipped.sum() > 100
+        assert np.abs(tilt[clipped] - MAX_TILT).max() < 1e-9
+        assert np.abs(np.linalg.norm(axis, axis=1) - 1).max() < 1e-12
 
 
 def test_smoothing_is_per_mm_not_per_point():

@@ -239,10 +239,14 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
             "ramp_fraction": tr.ramp_fraction,
             "dip_fraction": tr.dip_fraction,
             "max_fraction": tr.max_speed_error,
+            "zone_slow_fraction": tr.zone_slow_fraction,
             "definition": "TCP speed along the timed path vs commanded feed, fraction of "
                           "extrusion length; ramps = speeding up from / slowing to rest where the "
                           "robot stops at run ends; dips = slower stretches inside runs, listed "
-                          "with their cause",
+                          "with their cause; measured along the programmed path (the G-code "
+                          "polyline): zone_slow_fraction is the part of the length in corner "
+                          "zones where the rounded corner path itself runs more than the "
+                          "tolerance slower, at corners where the plan holds the feed",
         }
         dips = res.timing.dips.records(limit=1000)
         for d in dips:  # rows of the timed trajectory -> G-code lines, which a user can open

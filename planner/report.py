@@ -666,7 +666,9 @@ def _summary_rows(r: Mapping) -> list[tuple[str, str, str]]:
         frac = se.get("within_tolerance_fraction")
         add(f"TCP speed within {100 * se.get('tolerance', SPEED_TOL):.0f} % of feed",
             f"{_fmt(None if frac is None else 100 * frac)} % of extrusion length; max error "
-            f"{_fmt(None if se.get('max_fraction') is None else 100 * se['max_fraction'])} %",
+            f"{_fmt(None if se.get('max_fraction') is None else 100 * se['max_fraction'])} %"
+            + ("" if se.get("zone_slow_fraction") is None else
+               f"; rounded corner zones slower: {_fmt(100 * se['zone_slow_fraction'])} %"),
             "" if frac is None else ("ok" if frac >= 0.95 else "warn"))
     add("Cycle time", _hms(m.get("cycle_time_s")))
     add("Extrusion / travel time", f"{_hms(m.get('extrusion_time_s'))} / {_hms(m.get('travel_time_s'))}")

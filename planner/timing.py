@@ -247,6 +247,10 @@ class TimingReport:
     approach_s: float = 0.0            # their durations (part of travel_s)
     depart_s: float = 0.0
     notes: tuple[str, ...] = ()        # e.g. an approach lowered or skipped for want of IK
+    # of extrusion length: corner zones where the TCP, on the rounded corner path, runs more than
+    # 2 % slower than the planned speed although the plan holds the feed at that corner (see
+    # _zone_slow_length); not part of within_tol_fraction, which is measured on the programmed path
+    zone_slow_fraction: float = 0.0
 
     @property
     def chained_travels(self) -> int:
@@ -267,6 +271,7 @@ class TimingReport:
                     chained_s=self.chained_s, reconfigured_travels=self.reconfigured_travels,
                     reconfigure_z_max_mm=(float(self.travel_z_m[self.reconfigured].max() * 1e3)
                                           if self.reconfigured_travels else 0.0),
+                    zone_slow_fraction=self.zone_slow_fraction,
                     grid_points=self.grid_points, dropped_rows=self.dropped_rows, solver=self.solver)
 
 
@@ -443,6 +448,32 @@ def _grid(k: _Knots, step: float) -> _Grid:
     run_g0 = knot_g[k.first]
     run_g1 = knot_g[k.last]
     return _Grid(s, run, seg, qp, cg, delta, has_iv, knot_g, run_g0, run_g1, pid % 4)
+
+
+def _zone_slow_length(xyz: np.ndarray, k: _Knots, knot_v: np.ndarray) -> float:
+    """Length of the corner blends where the rounded path runs more than SPEED_TOL slower than
+    the path parameter, at corners where the plan holds the feed.
+
+    The path parameter s is the length of the programmed polyline; in a blend of half-width w the
+    joint slope, and so the TCP's tangent, moves linearly from one segment's to the next's, so the
+    TCP's own speed is s-dot |(1 - u) t_a + u t_b| (u = 0..1 across the blend): down to
+    s-dot cos(turn / 2) at the middle. |.|^2 = 1 - 2 u (1 - u) (1 - cos turn) stays above
+    (1 - tol)^2 except on a middle stretch of the blend of relative width sqrt(1 - 4 kappa)."""
+    inner = np.flatnonzero((k.w > 0) & k.ext)
+    inner = inner[(inner + 1 < k.rows.size)]
+    inner = inner[k.ext[inner + 1] & ~k.first[inner + 1]]
+    if inner.size == 0:
+        return 0.0
+    a = xyz[inner] - xyz[inner - 1]
+    b = xyz[inner + 1] - xyz[inner]
+    la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    ok = (la > _MIN_SEG_M) & (lb > _MIN_SEG_M)
+    cos = np.einsum("ij,ij->i", a, b) / np.where(ok, la * lb, 1.0)
+    kappa = (1.0 - (1.0 - SPEED_TOL) ** 2) / (2.0 * np.maximum(1.0 - cos, 1e-12))
+    frac = np.where(ok & (kappa < 0.25), np.sqrt(np.clip(1.0 - 4.0 * kappa, 0.0, None)), 0.0)
+    feed = np.minimum(k.feed[inner], k.feed[inner + 1])
+    held = np.abs(knot_v[inner] - feed) <= SPEED_TOL * feed
+    return float((2.0 * k.w[inner] * frac)[held].sum())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1783,6 +1814,7 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
         z_all_out = np.maximum(ends, begs)
         lift_all[unchained] = lift_m
         z_all_out[unchained] = z_tr
+    zone_slow = _zone_slow_length(traj.xyz_m[k.rows], k, tb["knot_v"])
     rep = TimingReport(cycle_s=float(t_out[-1] - t_out[0]), extrusion_s=float(run_time.sum()) - chained_s,
                        travel_s=float(trav_dur.sum()) + chained_s + app_s + dep_s,
                        extrusion_length_m=total_len,
@@ -1794,7 +1826,8 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
                        reconfigured=reconf_all,
                        approach_m=app["h"] if app is not None else 0.0,
                        depart_m=dep["h"] if dep is not None else 0.0,
-                       approach_s=app_s, depart_s=dep_s, notes=tuple(notes))
+                       approach_s=app_s, depart_s=dep_s, notes=tuple(notes),
+                       zone_slow_fraction=zone_slow / total_len if total_len > 0 else 0.0)
     if progress:
         progress(M, M)
     return timed, rep

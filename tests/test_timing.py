@@ -785,3 +785,25 @@ def test_approach_is_lowered_then_skipped_where_the_ik_has_no_solution():
     # and approach_m = 0 turns it off
     _, out0, rep0 = _approach_plan(TravelSpec(ik=ik, fk=fk, approach_m=0.0))
     assert between_runs(out0).all() and rep0.approach_s == 0.0 and not rep0.notes
+
+
+def test_corner_zones_where_the_rounded_path_runs_slow_are_reported():
+    """Speed holding is measured on the programmed path; the report also says how much of the
+    length lies in corner blends whose rounded path runs more than 2 % slower. An L of two 40 mm
+    legs at a gentle feed: one 90 deg corner, blend half-width 1 mm (both legs are long), so by the
+    velocity blend |(1-u) ta + u tb| the slow stretch is 2 mm x sqrt(1 - 4 kappa),
+    kappa = (1 - 0.98^2) / 2."""
+    leg = np.linspace(0.0, 0.04, 21)                    # 2 mm steps: the blend gets its full 1 mm
+    p0 = np.stack([-0.02 + leg, np.full_like(leg, -0.02), np.zeros_like(leg)], 1)
+    p1 = np.stack([np.full_like(leg, 0.02), -0.02 + leg, np.zeros_like(leg)], 1)[1:]
+    corner = np.concatenate([p0[:1], p0, p1])           # start point, then the L
+    slow_feed = 0.005                                   # the corner is taken at the feed
+    _, rep = time_trajectory(make_traj([corner], [slow_feed]), LIM, TRAVEL)
+    kappa = (1 - 0.98 ** 2) / 2
+    expected = 2e-3 * np.sqrt(1 - 4 * kappa)
+    assert rep.zone_slow_fraction * rep.extrusion_length_m == pytest.approx(expected, rel=1e-6)
+    # a straight run has none; the metric is in the report summary
+    line = np.concatenate([p0[:1], p0])
+    _, rep_line = time_trajectory(make_traj([line], [slow_feed]), LIM, TRAVEL)
+    assert rep_line.zone_slow_fraction == 0.0
+    assert rep.summary()["zone_slow_fraction"] == rep.zone_slow_fraction

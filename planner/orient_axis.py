@@ -96,9 +96,11 @@ def smooth_along_runs(values: np.ndarray, ds_mm: np.ndarray, group: np.ndarray,
     ab[2] = w + c + cn
     ab[3, :-1] = -c[1:]
     if curve_mm > 0 and n > 2:
-        # divided second difference at interior point i: a x_{i-1} + b x_i + e x_{i+1}
-        # (the curvature steps have a coarser floor: a zero-length move must not dominate)
-        h = np.maximum(ds_mm, max(min_step_mm, 0.05 * curve_mm))
+        # divided second difference at interior point i: a x_{i-1} + b x_i + e x_{i+1}, on the
+        # true steps: a step floored coarser would make the term ask for a turn across a
+        # micro-segment as if it were that long (the fork writes 6 um moves), and the joints
+        # would then have to turn within microns
+        h = np.maximum(ds_mm, min_step_mm)
         inner = np.zeros(n, bool)
         inner[1:-1] = same[1:-1] & same[2:]
         h0 = h

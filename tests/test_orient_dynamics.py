@@ -34,7 +34,7 @@ def _dense_minimiser(v, ds, group, L, C, min_step=1e-3):
             g = np.zeros(n)
             g[i], g[i - 1] = 1.0, -1.0
             M += L ** 2 / step[i] * np.outer(g, g)
-    h = np.maximum(ds, max(min_step, 0.05 * C))
+    h = np.maximum(ds, min_step)
     for i in range(1, n - 1):
         if same[i] and same[i + 1]:
             hm = 0.5 * (h[i] + h[i + 1])
@@ -56,7 +56,9 @@ def test_turn_rate_smoothing_solves_its_energy_and_keeps_a_steady_turn():
     assert np.abs(got - _dense_minimiser(v, ds, group, 1.3, 2.0)).max() < 1e-9
     # a steady turn (tilt vector linear in arc length) is left exactly as it is, even unevenly
     # sampled; first-order smoothing alone also keeps it, the point is the wobble below
-    s = np.cumsum(np.r_[0.0, rng.uniform(0.2, 1.0, 199)])
+    steps = rng.uniform(0.2, 1.0, 199)
+    steps[[50, 120]] = 0.006                            # the fork writes micro-moves like these
+    s = np.cumsum(np.r_[0.0, steps])
     xyz = np.stack([s, np.zeros_like(s), np.zeros_like(s)], 1)
     g0 = np.zeros(len(s), int)
     steady = np.stack([0.01 * s, -0.004 * s], 1)

@@ -111,6 +111,7 @@ class TimingLimits:
     feed_override_m_s: float | None = None  # one feed for all extrusion, instead of the G-code's
     grid_step_m: float = 0.5e-3        # longest TOPP-RA grid interval
     blend_radius_m: float = 1.0e-3     # largest half-width of a corner blend (like a zone)
+    tight_blend_intervals: int = 4     # grid intervals per half of a blend that binds a joint
 
 
 @dataclass(frozen=True)
@@ -397,7 +398,8 @@ class _Grid:
     part: np.ndarray       # (G,) 0 blend from the previous knot, 1 straight, 2 blend to the next, 3 end
 
 
-def _grid(k: _Knots, step: float) -> _Grid:
+def _grid(k: _Knots, step: float, blend_iv: np.ndarray | None = None) -> _Grid:
+    """blend_iv (K,): least intervals on each half of a knot's blend (default 1)."""
     segs = np.flatnonzero(~k.first)                 # knot index of each segment's end
     prev = segs - 1
     plen = k.s[segs] - k.s[prev]
@@ -405,6 +407,9 @@ def _grid(k: _Knots, step: float) -> _Grid:
     lens = np.stack([wa, plen - wa - wc, wc, np.zeros_like(wa)], axis=1)
     lens[:, 1] = np.maximum(lens[:, 1], 0.0)
     cnt = np.where(lens > 1e-9, np.ceil(lens / step - 1e-9), 0).astype(np.int64)
+    if blend_iv is not None:
+        cnt[:, 0] = np.where(lens[:, 0] > 1e-9, np.maximum(cnt[:, 0], blend_iv[prev]), 0)
+        cnt[:, 2] = np.where(lens[:, 2] > 1e-9, np.maximum(cnt[:, 2], blend_iv[segs]), 0)
     cnt[:, 3] = k.last[segs].astype(np.int64)      # the run's final knot
     # a segment with an unblended end (a motion end, or next to a zero-length move where the
     # robot nearly stops) shorter than the grid step would be a single interval between two
@@ -758,7 +763,13 @@ def _velocity_caps(k: _Knots, gr: _Grid, vel: np.ndarray, feed_end: float) -> np
 def _time_runs(k: _Knots, lim: TimingLimits, solver: str):
     vel = np.asarray(lim.vel_rad_s, float) * lim.vel_scale
     acc = np.asarray(lim.acc_rad_s2, float)
-    gr = _grid(k, lim.grid_step_m)
+    # a blend whose curvature alone would take a joint past its acceleration at the feed is
+    # where the speed has to come down and up again within the blend: one interval per half
+    # (constant s-ddot, limits imposed at its ends) can then only take it through zero, so such
+    # blends get a few intervals more
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tight = (np.abs(k.c) * (k.feed ** 2)[:, None] > acc[None, :]).any(axis=1)
+    gr = _grid(k, lim.grid_step_m, np.where(tight, lim.tight_blend_intervals, 1))
     vcap, feed2, jv = _velocity_caps(k, gr, vel, lim.blend_speed_m_s)
     nxt = np.minimum(np.arange(gr.s.size) + 1, gr.s.size - 1)
     nxt = np.where(gr.has_iv, nxt, np.arange(gr.s.size))
@@ -917,8 +928,8 @@ def _dips(k: _Knots, gr: _Grid, sol: dict, tcp_acc: float):
     endm[:-1] = cut | ~slow[1:]
     end = np.flatnonzero(slow & endm)
     ramp = (iv[start] == gr.run_g0[gr.run[iv[start]]]) | (iv[end] + 1 == gr.run_g1[gr.run[iv[end]]])
-    csum = np.concatenate(([0.0], np.cumsum(gr.delta[iv])))
-    length = csum[end + 1] - csum[start]
+    # path positions are per motion, so a dip's length does not depend on where a block starts
+    length = gr.s[iv[end] + 1] - gr.s[iv[start]]
     return dict(iv=iv, slow=slow, start=start, end=end, ramp=ramp, length=length, feed_iv=feed)
 
 

@@ -807,3 +807,29 @@ def test_corner_zones_where_the_rounded_path_runs_slow_are_reported():
     _, rep_line = time_trajectory(make_traj([line], [slow_feed]), LIM, TRAVEL)
     assert rep_line.zone_slow_fraction == 0.0
     assert rep.summary()["zone_slow_fraction"] == rep.zone_slow_fraction
+
+
+def test_a_wrist_that_starts_turning_at_a_short_move_slows_but_does_not_stop():
+    """A long straight move on a flat area, then short moves where the tool starts to follow a
+    dome: axis 4 goes from 0.3 to 2.2 deg/mm inside the corner blend of a 0.44 mm move (as in the
+    fork's dome_box). The blend's curvature bounds the speed to about sqrt(A / |q''|); the plan
+    must come down to about that, not to a standstill in the middle of the bead."""
+    from dataclasses import replace
+    steps = np.r_[23.56e-3, np.full(60, 0.44e-3)]
+    s = np.r_[0.0, np.cumsum(steps)]
+    path = np.stack([s - 0.02, np.zeros_like(s), np.zeros_like(s)], 1)
+    traj = make_traj([path], [0.06])
+    q = traj.q_rad.copy()
+    rate = np.radians(np.r_[0.0, 0.3, np.full(60, 2.2)]) * 1e3        # rad/m of each move
+    q[:, 3] = np.cumsum(rate * np.r_[0.0, steps])
+    traj = replace(traj, q_rad=q)
+    w = 0.22e-3                                                        # half the short move
+    v_corner = np.sqrt(LIM.acc_rad_s2[3] / ((rate[2] - rate[1]) / (2 * w)))
+    knot = 1                                                           # end of the long move
+    out, rep = time_trajectory(traj, LIM, TRAVEL)
+    at = np.flatnonzero(out.source_row == knot)[0]
+    assert 0.8 * v_corner <= out.v_m_s[at] <= 1.05 * v_corner
+    assert len(rep.dips) >= 1 and rep.dips.records()[0]["cause"] == "J4 acceleration"
+    # one grid interval per blend half (the grid before) could only pass this corner at rest
+    out1, _ = time_trajectory(traj, replace(LIM, tight_blend_intervals=1), TRAVEL)
+    assert out1.v_m_s[np.flatnonzero(out1.source_row == knot)[0]] < 0.1 * v_corner

@@ -154,7 +154,8 @@ def test_console_script_runs(tmp_path):
     assert r.returncode == 0 and r.stdout.startswith("nps ")
 
 
-@pytest.mark.parametrize("name", ["fork-nonplanar/wing.gcode", "fork-nonplanar/dome_box.gcode"])
+@pytest.mark.parametrize("name", ["fork-nonplanar/wing.gcode", "fork-nonplanar/dome_box.gcode",
+                                  "public/wing_test_rel_ext.gcode"])
 def test_shared_nonplanar_parts_plan_feasibly(tmp_path, name):
     src = DATA / name
     if not src.exists():
@@ -166,6 +167,12 @@ def test_shared_nonplanar_parts_plan_feasibly(tmp_path, name):
     assert m["tilt_max_deg"] <= 40.0 + 1e-6
     assert min(m["joint_margin_min_deg"]) >= 5.0 and m["q5_min_abs_deg"] >= 10.0
     assert m["deviation_mean_deg"] <= 1.0 and m["deviation_p95_deg"] <= 3.0
+    # the robot never comes to a standstill in the middle of a bead: between two extruding rows
+    # the TCP moves (1 mm/s is 2-5 % of these feeds)
+    t = _traj(tmp_path / f"{src.stem}_traj.csv")
+    ext = t["extrude"] == 1
+    inner = ext[1:-1] & ext[:-2] & ext[2:]
+    assert inner.sum() > 5000 and t["v"][1:-1][inner].min() >= 1.0
 
 
 def test_rapid_program_replays_the_trajectory(example_plan):

@@ -60,9 +60,11 @@ class Form:
     joint_margin_deg: str = _g(_DEFAULT_ORIENT.joint_margin_deg)
     wrist_margin_deg: str = _g(_DEFAULT_ORIENT.wrist_margin_deg)
     smooth_mm: str = _g(_DEFAULT_ORIENT.smooth_mm)
+    curve_mm: str = _g(_DEFAULT_ORIENT.curve_mm)
     method: str = _DEFAULT_ORIENT.method
     place: str = _DEFAULT_ORIENT.place
     speed_mm_s: str = ""              # empty: the G-code's F
+    acc_scale: str = _g(PlanOptions().acc_scale)
     extruder: str = PlanOptions().extruder
 
 
@@ -145,7 +147,8 @@ def build_job(form: Form) -> Job:
     margins = {}
     for key, label, unit in (("joint_margin_deg", "Joint margin", "deg"),
                              ("wrist_margin_deg", "Wrist margin", "deg"),
-                             ("smooth_mm", "Smoothing", "mm")):
+                             ("smooth_mm", "Smoothing", "mm"),
+                             ("curve_mm", "Turn smoothing", "mm")):
         v = _number(getattr(form, key), label, unit)
         if v < 0:
             raise InputError(f"{label} must not be negative, not {v:g}")
@@ -155,17 +158,21 @@ def build_job(form: Form) -> Job:
         raise InputError(f"Speed override must be positive, not {speed:g} (leave it empty "
                          "for the G-code's feeds)")
 
+    acc_scale = _number(form.acc_scale, "Joint acceleration scale", "x")
+    if not acc_scale > 0:
+        raise InputError(f"Joint acceleration scale must be positive, not {acc_scale:g}")
+
     def cell_pick(text: str) -> str | None:
         s = text.strip()
         return None if not s or s == CELL_DEFAULT else s
 
     orient = OrientOptions(max_tilt_deg=tilt, joint_margin_deg=margins["joint_margin_deg"],
                            wrist_margin_deg=margins["wrist_margin_deg"],
-                           smooth_mm=margins["smooth_mm"],
+                           smooth_mm=margins["smooth_mm"], curve_mm=margins["curve_mm"],
                            method=_choice(form.method, METHODS, "Orientation method"),
                            place=_place(form.place))
     opts = PlanOptions(orient=orient, cell=cell_pick(form.cell), robot=cell_pick(form.robot),
-                       tool=cell_pick(form.tool), speed_mm_s=speed,
+                       tool=cell_pick(form.tool), speed_mm_s=speed, acc_scale=acc_scale,
                        extruder=_choice(form.extruder, EXTRUDERS, "Extruder mode"))
     opts.validate()
     # a wrong cell / robot / tool name shows now, not after the worker started
@@ -462,14 +469,16 @@ class App:
         self._entry(ori, 1, "Joint margin (deg)", "joint_margin_deg")
         self._entry(ori, 2, "Wrist margin |J5| (deg)", "wrist_margin_deg")
         self._entry(ori, 3, "Smoothing (mm)", "smooth_mm")
-        self._combo(ori, 4, "Method", "method", list(METHODS))
-        self._combo(ori, 5, "Placement", "place", list(PLACES), readonly=False)
+        self._entry(ori, 4, "Turn smoothing (mm)", "curve_mm")
+        self._combo(ori, 5, "Method", "method", list(METHODS))
+        self._combo(ori, 6, "Placement", "place", list(PLACES), readonly=False)
         tim = ttk.LabelFrame(opts, text="Timing and output", padding=6)
         tim.grid(row=0, column=2, sticky="nsew", padx=(4, 0))
         self._entry(tim, 0, "Speed override (mm/s)", "speed_mm_s")
         ttk.Label(tim, text="empty: the G-code's feeds", foreground="#666").grid(
             row=1, column=0, columnspan=2, sticky="w")
         self._combo(tim, 2, "Extruder", "extruder", list(EXTRUDERS))
+        self._entry(tim, 3, "Joint acceleration scale", "acc_scale")
 
         run = ttk.Frame(main)
         run.grid(row=3, column=0, columnspan=4, sticky="ew")

@@ -60,6 +60,8 @@ def test_default_form_is_the_cli_default(tmp_path):
     assert float(Form().joint_margin_deg) == args.joint_margin
     assert float(Form().wrist_margin_deg) == args.wrist_margin
     assert float(Form().smooth_mm) == args.smooth
+    assert float(Form().curve_mm) == args.smooth_turn
+    assert float(Form().acc_scale) == args.acc_scale
     assert (Form().method, Form().place, Form().extruder) == (args.orient, args.place,
                                                                args.extruder)
 
@@ -67,15 +69,15 @@ def test_default_form_is_the_cli_default(tmp_path):
 def test_form_values_map_to_plan_options(tmp_path):
     form = example_form(tmp_path / "out", cell="irb4600_straight", robot="irb6700_200_260",
                         tool="nozzle_straight", max_tilt_deg=" 30 ", joint_margin_deg="3",
-                        wrist_margin_deg="12.5", smooth_mm="0", method="clip",
-                        place="10, -5", speed_mm_s="25", extruder="do")
+                        wrist_margin_deg="12.5", smooth_mm="0", curve_mm="3", method="clip",
+                        place="10, -5", speed_mm_s="25", extruder="do", acc_scale="2")
     job = build_job(form)
     o = job.options
     assert o.orient == OrientOptions(max_tilt_deg=30.0, joint_margin_deg=3.0,
-                                     wrist_margin_deg=12.5, smooth_mm=0.0, method="clip",
-                                     place="10,-5")
+                                     wrist_margin_deg=12.5, smooth_mm=0.0, curve_mm=3.0,
+                                     method="clip", place="10,-5")
     assert (o.cell, o.robot, o.tool) == ("irb4600_straight", "irb6700_200_260", "nozzle_straight")
-    assert o.speed_mm_s == 25.0 and o.extruder == "do"
+    assert o.speed_mm_s == 25.0 and o.extruder == "do" and o.acc_scale == 2.0
     assert job.outdir == tmp_path / "out"
     # "(from the cell)" and empty mean: what the cell file says
     o2 = build_job(example_form(tmp_path, robot=CELL_DEFAULT, tool="", cell="")).options
@@ -92,6 +94,8 @@ def test_form_values_map_to_plan_options(tmp_path):
     (dict(joint_margin_deg="-1"), "Joint margin must not be negative, not -1"),
     (dict(wrist_margin_deg="x"), "Wrist margin: 'x' is not a number (deg)"),
     (dict(smooth_mm="-0.5"), "Smoothing must not be negative, not -0.5"),
+    (dict(curve_mm="-1"), "Turn smoothing must not be negative, not -1"),
+    (dict(acc_scale="0"), "Joint acceleration scale must be positive, not 0"),
     (dict(speed_mm_s="0"), "Speed override must be positive, not 0"),
     (dict(place="left"), "Placement: 'left' is not center, gcode or X,Y in mm"),
     (dict(place="1,2,3"), "Placement: '1,2,3' is not center, gcode or X,Y in mm"),

@@ -1,12 +1,13 @@
 """Plan every sample G-code in ../shared/data/gcode with the default options; print a markdown
 table of what a lab checks: reach, tilt, margins, speed holding, cycle time.
 
-    python experiments/sample_files.py [--data DIR]
+    python experiments/sample_files.py [--data DIR] [--corner-speed polyline|path]
 """
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from planner.errors import InputError
@@ -25,7 +26,9 @@ def _standstills(traj) -> int:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--corner-speed", choices=("polyline", "path"), default="polyline")
     a = ap.parse_args()
+    opts = PlanOptions(corner_speed=a.corner_speed)
     files = sorted(a.data.rglob("*.gcode"))
     if not files:
         raise SystemExit(f"no G-code under {a.data}")
@@ -37,11 +40,11 @@ def main() -> None:
         name = str(f.relative_to(a.data))
         t = time.perf_counter()
         try:
-            res = plan_gcode(f, PlanOptions())
+            res = plan_gcode(f, opts)
         except InputError as e:  # a file the planner refuses: say why, then plan it repaired
             print(f"| {name} | refused (exit 2): {e.message} |" + " |" * 14)
             name += " (--fix-z-drops)"
-            res = plan_gcode(f, PlanOptions(fix_z_drops=True))
+            res = plan_gcode(f, replace(opts, fix_z_drops=True))
         el = time.perf_counter() - t
         o, tr = res.orient, res.timing
         timing = (f"{100 * tr.within_tol_fraction:.1f} % | {100 * tr.ramp_fraction:.1f} % | "

@@ -335,6 +335,10 @@ def _add_plan(sub) -> None:
     t.add_argument("--acc-scale", type=float, default=1.0, metavar="F",
                    help="multiply the cell's joint accelerations (they are conservative guesses: "
                         "ABB publishes none; default 1)")
+    t.add_argument("--corner-speed", choices=("polyline", "path"), default="polyline",
+                   help="what the feed bounds: the speed along the G-code's points (polyline, "
+                        "default; PART_traj.csv's v) or the TCP's speed on the rounded corners "
+                        "(path: the polyline speed then exceeds the feed inside corner zones)")
     t.add_argument("--tcp-acc", type=float, default=2000.0, metavar="MM_S2",
                    help="TCP acceleration along the path (default 2000)")
     t.add_argument("--lift", type=float, default=2.0, metavar="MM",
@@ -364,7 +368,8 @@ def _run_plan(args, console: Console) -> int:
                              method=args.orient, place=args.place),
         normals=_normal_options(args), cell=args.cell, robot=args.robot, tool=args.tool,
         speed_mm_s=args.speed, speed_scale=args.speed_scale, vel_scale=args.vel_scale,
-        tcp_acc_mm_s2=args.tcp_acc, acc_scale=args.acc_scale, lift_mm=args.lift, max_lines=args.max_lines,
+        tcp_acc_mm_s2=args.tcp_acc, acc_scale=args.acc_scale, corner_speed=args.corner_speed,
+        lift_mm=args.lift, max_lines=args.max_lines,
         extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops)
     gcode = Path(args.gcode)
     outdir = Path(args.output) if args.output else gcode.with_name(gcode.stem + "_nps")

@@ -28,6 +28,7 @@ from .trajectory import Trajectory
 ProgressFactory = Optional[Callable[[str], Progress]]
 
 EXTRUDERS = ("ao", "triggspeed", "do", "none")
+CORNER_SPEEDS = ("polyline", "path")
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,10 @@ class PlanOptions:
     vel_scale: float | None = None      # fraction of datasheet joint speeds (None: the cell's)
     tcp_acc_mm_s2: float = 2000.0       # tangential TCP acceleration on extrusion runs
     acc_scale: float = 1.0              # multiplies the cell's joint accelerations
+    # what the feed bounds: "polyline" the speed along the G-code's points (what PART_traj.csv
+    # lists), "path" the TCP's speed on the rounded corners (the polyline speed then exceeds the
+    # feed inside corner zones)
+    corner_speed: str = "polyline"
     lift_mm: float = 2.0                # travel clearance above the printed part nearby
     max_lines: int = 20000              # RAPID lines per module before splitting
     extruder: str = "ao"                # ao | triggspeed | do | none
@@ -61,6 +66,8 @@ class PlanOptions:
             raise InputError(f"--speed must be a positive number, not {self.speed_mm_s}")
         if self.vel_scale is not None and not 0 < self.vel_scale <= 1:
             raise InputError("--vel-scale must be in (0, 1]")
+        if self.corner_speed not in CORNER_SPEEDS:
+            raise InputError(f"--corner-speed must be one of {', '.join(CORNER_SPEEDS)}")
         if self.max_lines < 100:
             raise InputError("--max-lines must be at least 100")
         if not 0 <= self.lift_mm < np.inf:
@@ -113,7 +120,8 @@ def timing_setup(cell: Cell, opts: PlanOptions = PlanOptions()) -> tuple[TimingL
         vel_rad_s=cell.robot.vel_rad_s, acc_rad_s2=cell.acc_rad_s2 * opts.acc_scale,
         tcp_acc_m_s2=opts.tcp_acc_mm_s2 * 1e-3, speed_scale=opts.speed_scale,
         vel_scale=cell.vel_scale if opts.vel_scale is None else opts.vel_scale,
-        feed_override_m_s=None if opts.speed_mm_s is None else opts.speed_mm_s * 1e-3)
+        feed_override_m_s=None if opts.speed_mm_s is None else opts.speed_mm_s * 1e-3,
+        corner_path_speed=opts.corner_speed == "path")
     travel = TravelSpec(ik=lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
                         fk=lambda q: tcp_fk(cell, q), clearance_m=opts.lift_mm * 1e-3)
     return limits, travel
@@ -205,6 +213,7 @@ def _limits(res: PlanResult) -> dict:
         "joint_speed_deg_s": np.degrees(rob.vel_rad_s * vel_scale).tolist(),
         "joint_acc_deg_s2": np.degrees(res.cell.acc_rad_s2 * o.acc_scale).tolist(),
         "tcp_acc_mm_s2": o.tcp_acc_mm_s2,
+        "corner_speed": o.corner_speed,
         "speed_mm_s": o.speed_mm_s,
         "speed_scale": o.speed_scale,
     }

@@ -112,6 +112,10 @@ class TimingLimits:
     grid_step_m: float = 0.5e-3        # longest TOPP-RA grid interval
     blend_radius_m: float = 1.0e-3     # largest half-width of a corner blend (like a zone)
     tight_blend_intervals: int = 4     # grid intervals per half of a blend that binds a joint
+    # False: the feed bounds the speed along the programmed polyline (PART_traj.csv's points);
+    # True: it bounds the TCP's speed on the rounded corner path, which the polyline speed then
+    # exceeds inside corner blends (see _zone_factor)
+    corner_path_speed: bool = False
 
 
 @dataclass(frozen=True)
@@ -186,7 +190,7 @@ class SpeedProfile:
     s_m: np.ndarray            # (G,) path position from the run's start
     run: np.ndarray            # (G,) run index (0..R-1, order of appearance)
     t_s: np.ndarray            # (G,) time (trajectory clock)
-    v_m_s: np.ndarray          # (G,) TCP speed
+    v_m_s: np.ndarray          # (G,) path speed s-dot (the TCP's on straight pieces)
     feed_m_s: np.ndarray       # (G,) commanded feed of the interval starting here
     dq_ds: np.ndarray          # (G, 6) q'(s)
     d2q_ds2: np.ndarray        # (G, 6) q'' on the interval starting here (constant on it)
@@ -292,9 +296,10 @@ class _Knots:
     c: np.ndarray          # (K, 6) q'' inside the blend
     feed: np.ndarray       # (K,) feed of the arriving segment (m/s)
     ext: np.ndarray        # (K,) bool: the arriving segment extrudes (False: first or chained travel)
+    cz: np.ndarray         # (K,) 1 - cos(turn of the TCP path) at a blended knot, else 0
 
 
-_KNOT_FIELDS = ("rows", "run", "first", "last", "s", "seg_len", "d", "w", "c", "feed", "ext")
+_KNOT_FIELDS = ("rows", "run", "first", "last", "s", "seg_len", "d", "w", "c", "feed", "ext", "cz")
 
 
 def _find_runs(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
@@ -380,7 +385,17 @@ def _knots(traj: Trajectory, firsts: np.ndarray, lasts: np.ndarray, lim: TimingL
                          f"or plan with --speed (trajectory row {bad})")
         err.row = bad           # the caller maps it to its G-code line
         raise err
-    return _Knots(rows, run, first, last, s, seg, d, w, c, feed, ext)
+    # the TCP path's turn at each blended knot (the corner model's speed factor, _zone_factor)
+    cz = np.zeros(run.size)
+    blended = np.flatnonzero(w > 0)
+    if blended.size:
+        a = xyz[blended] - xyz[blended - 1]
+        b = xyz[blended + 1] - xyz[blended]
+        la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+        ok = (la > _MIN_SEG_M) & (lb > _MIN_SEG_M)
+        cos = np.einsum("ij,ij->i", a, b) / np.where(ok, la * lb, 1.0)
+        cz[blended] = np.where(ok, 1.0 - np.clip(cos, -1.0, 1.0), 0.0)
+    return _Knots(rows, run, first, last, s, seg, d, w, c, feed, ext, cz)
 
 
 @dataclass
@@ -455,27 +470,19 @@ def _grid(k: _Knots, step: float, blend_iv: np.ndarray | None = None) -> _Grid:
     return _Grid(s, run, seg, qp, cg, delta, has_iv, knot_g, run_g0, run_g1, pid % 4)
 
 
-def _zone_slow_length(xyz: np.ndarray, k: _Knots, knot_v: np.ndarray) -> float:
+def _zone_slow_length(k: _Knots, knot_v: np.ndarray) -> float:
     """Length of the corner blends where the rounded path runs more than SPEED_TOL slower than
-    the path parameter, at corners where the plan holds the feed.
+    the path speed, at corners where the plan holds the feed (path speed statistics only).
 
-    The path parameter s is the length of the programmed polyline; in a blend of half-width w the
-    joint slope, and so the TCP's tangent, moves linearly from one segment's to the next's, so the
-    TCP's own speed is s-dot |(1 - u) t_a + u t_b| (u = 0..1 across the blend): down to
-    s-dot cos(turn / 2) at the middle. |.|^2 = 1 - 2 u (1 - u) (1 - cos turn) stays above
-    (1 - tol)^2 except on a middle stretch of the blend of relative width sqrt(1 - 4 kappa)."""
-    inner = np.flatnonzero((k.w > 0) & k.ext)
-    inner = inner[(inner + 1 < k.rows.size)]
-    inner = inner[k.ext[inner + 1] & ~k.first[inner + 1]]
+    By the corner model of _zone_factor the TCP's speed is s-dot |dx/ds| with
+    |dx/ds|^2 = 1 - 2 u (1 - u) (1 - cos turn): it stays above (1 - tol) except on a middle stretch
+    of the blend of relative width sqrt(1 - 4 kappa), kappa = (1 - (1 - tol)^2) / (2 (1 - cos))."""
+    inner = np.flatnonzero((k.w > 0) & k.ext & (k.cz > 0))
+    inner = inner[k.ext[inner + 1]]                # blended knots are interior: inner + 1 exists
     if inner.size == 0:
         return 0.0
-    a = xyz[inner] - xyz[inner - 1]
-    b = xyz[inner + 1] - xyz[inner]
-    la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
-    ok = (la > _MIN_SEG_M) & (lb > _MIN_SEG_M)
-    cos = np.einsum("ij,ij->i", a, b) / np.where(ok, la * lb, 1.0)
-    kappa = (1.0 - (1.0 - SPEED_TOL) ** 2) / (2.0 * np.maximum(1.0 - cos, 1e-12))
-    frac = np.where(ok & (kappa < 0.25), np.sqrt(np.clip(1.0 - 4.0 * kappa, 0.0, None)), 0.0)
+    kappa = (1.0 - (1.0 - SPEED_TOL) ** 2) / (2.0 * k.cz[inner])
+    frac = np.where(kappa < 0.25, np.sqrt(np.clip(1.0 - 4.0 * kappa, 0.0, None)), 0.0)
     feed = np.minimum(k.feed[inner], k.feed[inner + 1])
     held = np.abs(knot_v[inner] - feed) <= SPEED_TOL * feed
     return float((2.0 * k.w[inner] * frac)[held].sum())
@@ -727,8 +734,30 @@ def _solve_toppra(gr: _Grid, cap: np.ndarray, x_start: float, x_end: float, acc,
 # ----------------------------------------------------------------------------------------------
 # extrusion runs
 
-def _velocity_caps(k: _Knots, gr: _Grid, vel: np.ndarray, feed_end: float) -> np.ndarray:
-    """x bounds at grid points: feed, joint velocity (model slope and data slope), run-end speed."""
+def _zone_factor(k: _Knots, gr: _Grid) -> np.ndarray:
+    """TCP speed over path speed (|dx/ds|) at every grid point: 1 on straight pieces; inside a
+    corner blend the joint slope, and with it the TCP's tangent, moves linearly from one segment's
+    to the next's, so |dx/ds|^2 = 1 - 2 u (1 - u) (1 - cos turn), u = 0..1 across the blend
+    (cos(turn / 2) at the middle, where the polyline has its corner point)."""
+    vz = np.ones(gr.s.size)
+    seg = gr.seg
+    a = np.flatnonzero(gr.part == 0)                 # blend from the knot before
+    kn = seg[a] - 1
+    wa = k.w[kn]
+    ua = 0.5 + (gr.s[a] - k.s[kn]) / np.where(wa > 0, 2.0 * wa, 1.0)
+    vz[a] = np.where(wa > 0, np.sqrt(np.maximum(1.0 - 2.0 * ua * (1.0 - ua) * k.cz[kn], 0.0)), 1.0)
+    c = np.flatnonzero(gr.part == 2)                 # blend to the knot ending this segment
+    kn = seg[c]
+    wc = k.w[kn]
+    uc = (gr.s[c] - (k.s[kn] - wc)) / np.where(wc > 0, 2.0 * wc, 1.0)
+    vz[c] = np.where(wc > 0, np.sqrt(np.maximum(1.0 - 2.0 * uc * (1.0 - uc) * k.cz[kn], 0.0)), 1.0)
+    return np.maximum(vz, 1e-3)
+
+
+def _velocity_caps(k: _Knots, gr: _Grid, vel: np.ndarray, feed_end: float,
+                   vz: np.ndarray | None = None) -> np.ndarray:
+    """x bounds at grid points: feed (on the TCP's speed s-dot vz where vz is given),
+    joint velocity (model slope and data slope), run-end speed."""
     G = gr.s.size
     feed2 = k.feed[gr.seg] ** 2
     dq_seg = np.abs(k.d[gr.seg])
@@ -745,6 +774,8 @@ def _velocity_caps(k: _Knots, gr: _Grid, vel: np.ndarray, feed_end: float) -> np
     to_next = (gr.part == 2) & ~k.last[seg]
     nk = np.minimum(seg[to_next] + 1, k.feed.size - 1)
     feed2[to_next] = np.minimum(feed2[to_next], k.feed[nk] ** 2)
+    if vz is not None:
+        feed2 = feed2 / vz ** 2
     dq_seg[kg] = np.maximum(dq_seg[kg], np.abs(k.d[inner + 1]))
     # model slope at both ends of the neighbouring intervals (q' is affine on an interval)
     qa = np.abs(gr.qp)
@@ -770,7 +801,8 @@ def _time_runs(k: _Knots, lim: TimingLimits, solver: str):
     with np.errstate(divide="ignore", invalid="ignore"):
         tight = (np.abs(k.c) * (k.feed ** 2)[:, None] > acc[None, :]).any(axis=1)
     gr = _grid(k, lim.grid_step_m, np.where(tight, lim.tight_blend_intervals, 1))
-    vcap, feed2, jv = _velocity_caps(k, gr, vel, lim.blend_speed_m_s)
+    vz = _zone_factor(k, gr) if lim.corner_path_speed else None
+    vcap, feed2, jv = _velocity_caps(k, gr, vel, lim.blend_speed_m_s, vz)
     nxt = np.minimum(np.arange(gr.s.size) + 1, gr.s.size - 1)
     nxt = np.where(gr.has_iv, nxt, np.arange(gr.s.size))
     cap = np.empty_like(vcap)
@@ -796,15 +828,18 @@ def _time_runs(k: _Knots, lim: TimingLimits, solver: str):
     u[iv] = (x[iv + 1] - x[iv]) / (2.0 * gr.delta[iv])
     dt = np.zeros_like(sd)
     dt[iv] = 2.0 * gr.delta[iv] / np.maximum(sd[iv] + sd[iv + 1], 1e-12)
-    return gr, dict(sd=sd, x=x, hi=hi, u=u, dt=dt, vcap=vcap, feed2=feed2, jv=jv, cap=cap,
-                    cap_arg=cap_arg, acc=acc)
+    # v: the speed the statistics and the rows report: the path speed, or with corner_path_speed
+    # the TCP's speed on the rounded corners
+    v = sd * vz if vz is not None else sd
+    return gr, dict(sd=sd, v=v, vz=vz, x=x, hi=hi, u=u, dt=dt, vcap=vcap, feed2=feed2, jv=jv,
+                    cap=cap, cap_arg=cap_arg, acc=acc)
 
 
 def _block_stats(k: _Knots, gr: _Grid, sol: dict, tcp_acc: float) -> dict:
     """Speed statistics (lengths, worst errors) and the dips of one block of motions; dips are
     given by knot index (the knot ending the segment) and motion index, local to the block."""
     dd = _dips(k, gr, sol, tcp_acc)
-    iv, feed_iv, sd = dd["iv"], dd["feed_iv"], sol["sd"]
+    iv, feed_iv, sd = dd["iv"], dd["feed_iv"], sol["v"]
     # real length of each interval: the zero-length floor does not count as extrusion
     real = gr.delta[iv] * (k.seg_len[gr.seg[iv]] > 0)
     err = np.maximum(np.abs(sd[iv] - feed_iv), np.abs(sd[iv + 1] - feed_iv)) / feed_iv
@@ -833,7 +868,10 @@ def _block_stats(k: _Knots, gr: _Grid, sol: dict, tcp_acc: float) -> dict:
         members = np.arange(cnt.sum()) - np.repeat(firstm, cnt) + st[rid]
         order = np.lexsort((lo_pt[members], rid))
         gmin = which[members[order[firstm]]]
-        causes = _dip_causes(gr, sol, gmin, k.feed[gr.seg[gmin]] ** 2, tcp_acc)
+        own = k.feed[gr.seg[gmin]] ** 2
+        if sol["vz"] is not None:                  # the caps are on s-dot: compare like with like
+            own = own / sol["vz"][gmin] ** 2
+        causes = _dip_causes(gr, sol, gmin, own, tcp_acc)
         out["dips"] = dict(run=gr.run[iv[st]], k_start=gr.seg[iv[st]], k_end=gr.seg[iv[en]],
                            s=gr.s[gmin], length=dd["length"][dsel], vmin=sd[gmin], feed=feed_iv[st],
                            cause=causes)
@@ -890,7 +928,7 @@ def _time_blocks(k: _Knots, lim: TimingLimits, solver: str, keep_profile: bool =
         t_local[1:] = np.cumsum(dt)[:-1]
         t_local -= t_local[gr.run_g0][gr.run]
         knot_tl[k0:k1] = t_local[gr.knot_g]
-        knot_v[k0:k1] = sol["sd"][gr.knot_g]
+        knot_v[k0:k1] = sol["v"][gr.knot_g]
         chained_s += float(dt[~sub.ext[gr.seg]].sum())
         grid_points += gr.s.size
         st = _block_stats(sub, gr, sol, lim.tcp_acc_m_s2)
@@ -914,7 +952,7 @@ def _time_blocks(k: _Knots, lim: TimingLimits, solver: str, keep_profile: bool =
 def _dips(k: _Knots, gr: _Grid, sol: dict, tcp_acc: float):
     """Slow regions (v < 98 % feed) on the extruding intervals of each motion: ramps touch a
     motion end (where the robot stands), dips are the rest (chained travels only split them)."""
-    sd = sol["sd"]
+    sd = sol["v"]
     iv = np.flatnonzero(gr.has_iv & k.ext[gr.seg])
     feed = k.feed[gr.seg[iv]]
     lo = np.minimum(sd[iv], sd[iv + 1])
@@ -1825,7 +1863,8 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
         z_all_out = np.maximum(ends, begs)
         lift_all[unchained] = lift_m
         z_all_out[unchained] = z_tr
-    zone_slow = _zone_slow_length(traj.xyz_m[k.rows], k, tb["knot_v"])
+    # with corner_path_speed the statistics already measure the rounded corners
+    zone_slow = 0.0 if limits.corner_path_speed else _zone_slow_length(k, tb["knot_v"])
     rep = TimingReport(cycle_s=float(t_out[-1] - t_out[0]), extrusion_s=float(run_time.sum()) - chained_s,
                        travel_s=float(trav_dur.sum()) + chained_s + app_s + dep_s,
                        extrusion_length_m=total_len,

@@ -833,3 +833,30 @@ def test_a_wrist_that_starts_turning_at_a_short_move_slows_but_does_not_stop():
     # one grid interval per blend half (the grid before) could only pass this corner at rest
     out1, _ = time_trajectory(traj, replace(LIM, tight_blend_intervals=1), TRAVEL)
     assert out1.v_m_s[np.flatnonzero(out1.source_row == knot)[0]] < 0.1 * v_corner
+
+
+def test_corner_path_speed_holds_the_feed_on_the_rounded_corner():
+    """With corner_path_speed the feed bounds the TCP's speed on the rounded corner path: at a
+    gentle feed the path speed rises inside the blend so that the TCP itself keeps the feed, the
+    rows report that speed, and no corner zone is left slow."""
+    from dataclasses import replace
+    leg = np.linspace(0.0, 0.04, 21)
+    p0 = np.stack([-0.02 + leg, np.full_like(leg, -0.02), np.zeros_like(leg)], 1)
+    p1 = np.stack([np.full_like(leg, 0.02), -0.02 + leg, np.zeros_like(leg)], 1)[1:]
+    corner = np.concatenate([p0[:1], p0, p1])
+    feed = 0.005
+    traj = make_traj([corner], [feed])
+    lim = replace(LIM, corner_path_speed=True)
+    out, rep = time_trajectory(traj, lim, TRAVEL, keep_profile=True)
+    at = np.flatnonzero(out.source_row == 21)[0]                 # the corner point
+    assert out.v_m_s[at] == pytest.approx(feed, rel=1e-6)
+    # the path speed there is feed / cos(45 deg): the TCP cuts the corner at the feed
+    p = rep.profile
+    s_corner = 0.04
+    g = np.argmin(np.abs(p.s_m - s_corner))
+    assert p.v_m_s[g] == pytest.approx(feed / np.cos(np.radians(45)), rel=1e-3)
+    assert rep.zone_slow_fraction == 0.0 and rep.max_overspeed <= 1e-9
+    assert rep.within_tol_fraction + rep.ramp_fraction == pytest.approx(1.0, abs=1e-9)
+    # the same plan on the polyline definition leaves the rounded corner slow instead
+    _, rep0 = time_trajectory(traj, LIM, TRAVEL)
+    assert rep0.zone_slow_fraction > 0 and rep.cycle_s < rep0.cycle_s

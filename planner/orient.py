@@ -31,9 +31,8 @@ from .orient_axis import (arc_steps_mm, axis_rate_deg_mm, clip_tilt_vector, plan
                           seed_axes_rotation, smooth_along_runs, tilt_deg, tilt_vector,
                           tool_rotation)
 from .orient_spin import (Limits, center_joints_in_limits, choose_branches, continue_runs,
-                          flange_targets,
-                          group_bounds, node_cost, pick_stations, score_deg, sweep_scores,
-                          unwrap_groups, viterbi_spin)
+                          flange_targets, group_bounds, node_cost, pick_stations, score_deg,
+                          sweep_scores, unwrap_groups, viterbi_spin)
 from .progress import Progress
 from .toolpath import Toolpath
 from .trajectory import (REACH_BRANCH, REACH_JOINT_LIMIT, REACH_OK, REACH_POSITION,
@@ -48,7 +47,7 @@ class OrientOptions:
     joint_margin_deg: float = 5.0       # keep this far from every joint limit
     wrist_margin_deg: float = 10.0      # keep |q5| at least this
     smooth_mm: float = 1.5              # axis smoothing length along the path (0 = none)
-    curve_mm: float = 2.0               # axis curvature smoothing length (0 = none): evens out
+    curve_mm: float = 2.0               # axis turn-rate smoothing length (0 = none): evens out
                                         # the turn rate, which the wrist must accelerate through
     method: str = "optimize"            # optimize | clip | seed
     place: str = "center"               # center | gcode | X,Y (mm)
@@ -199,7 +198,8 @@ def _ik_branch(cell, xyz_m: np.ndarray, R: np.ndarray, branch: np.ndarray,
 
 
 def _finish_joints(q: np.ndarray, group: np.ndarray, lim: Limits) -> np.ndarray:
-    """Continuous joints along each run, each run moved by 2*pi*k to sit best inside limits."""
+    """Continuous joints along each run, each run moved by 2*pi*k to sit best inside limits,
+    or to continue the run before it where that stays comfortably inside them."""
     q = unwrap_groups(q, group)
     q = center_joints_in_limits(q, group, lim.lower, lim.upper)
     return continue_runs(q, group, lim.lower, lim.upper, np.radians(15.0))
@@ -285,10 +285,11 @@ def _spin_stage(cell, opts: OrientOptions, lim: Limits, xyz_m, axis, group, ds, 
         wr = np.take_along_axis(wrist, b_st[:, None, None], axis=2)[:, :, 0]
         # the wrist only matters where the tool axis turns along the run: weight by the run's
         # mean turn rate squared (planar runs keep the margin-only cost)
-        gst, glen = group_bounds(group)
+        gst, _ = group_bounds(group)
         turn = axis_rate_deg_mm(axis, ds) * ds
         run_len = np.add.reduceat(ds, gst)
         rate = np.add.reduceat(turn, gst) / np.maximum(run_len, 1e-9)
+        # every run has stations (its first and last point at least), in the same order
         weight = opts.wrist_weight * np.repeat(rate ** 2, lengths)[:, None]
     cost = node_cost(sc, opts.comfort_deg, wr, opts.wrist_comfort_deg, weight)
     k = viterbi_spin(cost, ds_st, sgroup, spins, opts.spin_weight)

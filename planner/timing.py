@@ -1038,9 +1038,10 @@ class _HeightMap:
     def add(self, sl: slice) -> None:
         np.maximum.at(self.z, (self.ij[sl, 0], self.ij[sl, 1]), self.pts[sl, 2])
 
-    def near(self, p0: np.ndarray, p1: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    def near(self, p0: np.ndarray, p1: np.ndarray, radius: float, offsets: bool = False):
         """Heights of the filled cells within radius (+ the cell's half diagonal) of the xy
-        segment p0-p1, and the segment parameter (0..1) of the closest point to each."""
+        segment p0-p1, and the segment parameter (0..1) of the closest point to each; with
+        offsets, also the xy vectors from those closest points to the cell centres."""
         reach = radius + self.cell * 0.7072
         a0 = np.floor((np.minimum(p0[:2], p1[:2]) - reach - self.lo) / self.cell).astype(int)
         a1 = np.floor((np.maximum(p0[:2], p1[:2]) + reach - self.lo) / self.cell).astype(int) + 1
@@ -1048,15 +1049,19 @@ class _HeightMap:
         a1 = np.clip(a1, 0, self.shape)
         sub = self.z[a0[0]:a1[0], a0[1]:a1[1]]
         if not sub.size:
-            return np.zeros(0), np.zeros(0)
+            return (np.zeros(0), np.zeros(0)) + ((np.zeros((0, 2)),) if offsets else ())
         cx = (self.lo[0] + (np.arange(a0[0], a1[0]) + 0.5) * self.cell - p0[0])[:, None]
         cy = (self.lo[1] + (np.arange(a0[1], a1[1]) + 0.5) * self.cell - p0[1])[None, :]
         seg = p1[:2] - p0[:2]
         L2 = float(seg @ seg)
         tt = (np.clip((cx * seg[0] + cy * seg[1]) / L2, 0, 1) if L2 > 0
               else np.zeros(sub.shape))
-        dist = np.hypot(cx - tt * seg[0], cy - tt * seg[1])
+        ox, oy = cx - tt * seg[0], cy - tt * seg[1]
+        dist = np.hypot(ox, oy)
         m = (dist <= reach) & np.isfinite(sub)
+        if offsets:
+            off = np.stack([np.broadcast_to(ox, sub.shape)[m], np.broadcast_to(oy, sub.shape)[m]], 1)
+            return sub[m], np.broadcast_to(tt, sub.shape)[m], off
         return sub[m], tt[m]
 
 
@@ -1073,11 +1078,17 @@ def _chain_candidates(traj: Trajectory, e_rows: np.ndarray, b_rows: np.ndarray,
 
 
 def _travel_heights(xyz: np.ndarray, rows: np.ndarray, run: np.ndarray, cand: np.ndarray,
-                    spec: TravelSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    spec: TravelSpec, normal: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per travel between runs r and r+1 (rows/run: the runs' knots, start points included):
     TCP height (clearance above the highest printed point near its xy segment), whether it is
     direct (too short to lift), and whether it is chained: a candidate (cand) with no printed
-    point near its straight segment standing above it (chained travels need no height)."""
+    point near its straight segment standing above it (chained travels need no height).
+
+    "Above" is measured from the layer's surface through the segment: the plane normal to the
+    surface normal at the travel's ends (normal: (N, 3) per row of xyz, else vertical). On a
+    sloped layer the bead beside the hop lies on that plane, as it does beside a line being
+    printed, where a world-z test would see it standing up to tan(slope) x the distance above."""
     R = int(run.max()) + 1
     if R < 2:
         return np.zeros(0), np.zeros(0, bool), np.zeros(0, bool)
@@ -1100,8 +1111,14 @@ def _travel_heights(xyz: np.ndarray, rows: np.ndarray, run: np.ndarray, cand: np
         if fine is not None:
             fine.add(sl)
         if cand[r]:
-            zc, tc = fine.near(p0, p1, spec.chain_radius_m)
-            chain[r] = not np.any(zc > p0[2] + tc * (p1[2] - p0[2]) + spec.chain_z_tol_m)
+            zc, tc, off = fine.near(p0, p1, spec.chain_radius_m, offsets=True)
+            z_ref = p0[2] + tc * (p1[2] - p0[2])
+            if normal is not None:
+                n = normal[run_hi[r] - 1] + normal[run_lo[r + 1]]
+                nn = np.linalg.norm(n)
+                if nn > 0 and n[2] > 0.5 * nn:      # a plane of the layer, not a wall
+                    z_ref = z_ref - (off @ n[:2]) / n[2]
+            chain[r] = not np.any(zc > z_ref + spec.chain_z_tol_m)
             if chain[r]:
                 z_travel[r] = top
                 continue
@@ -1686,7 +1703,8 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
         rows0, run0, _ = _run_rows(firsts, lasts)
         cand = _chain_candidates(traj, lasts[:-1], firsts[1:] - 1, travel)
         cand, chain_feed = _chain_joints(traj, lasts[:-1], firsts[1:] - 1, cand, travel, limits)
-        z_all, direct_all, chain = _travel_heights(traj.xyz_m, rows0, run0, cand, travel)
+        z_all, direct_all, chain = _travel_heights(traj.xyz_m, rows0, run0, cand, travel,
+                                                   normal=np.asarray(traj.normal, float)[rows0])
         chain_feed = np.where(chain, chain_feed, 0.0)
     k = _knots(traj, firsts, lasts, limits, chain, chain_feed)
     R = int(k.run[-1]) + 1                          # motions: runs joined by chained travels

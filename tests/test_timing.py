@@ -306,6 +306,33 @@ def test_short_travels_are_chained_and_hold_the_feed():
     assert np.allclose(rep.profile.v_m_s, ref.profile.v_m_s, rtol=1e-3, atol=1e-5)
 
 
+def test_short_travels_on_a_sloped_layer_are_chained_too():
+    """A layer on a 10 deg slope (a curved-bed print, a non-planar top), rising along the lines:
+    the bead just printed beside a 1 mm hop between lines lies on the layer's surface, up to
+    tan(10 deg) x 0.5 mm = 0.09 mm higher in world z than the hop but not above the surface; it must
+    not count as standing in the way. A real bump on the same slope still stops the chaining."""
+    from dataclasses import replace
+    slope = np.tan(np.radians(10.0))
+    # lines sampled every 0.25 mm, as a slicer writes a curved layer
+    runs = [np.stack([np.linspace(r[0, 0], r[1, 0], 81), np.full(81, r[0, 1]), np.zeros(81)], 1)
+            for r in serpentine(20, 0.02, 0.001)]
+    for r in runs:
+        r[:, 2] = slope * (r[:, 0] + 0.01)             # the layer rises along the lines (x)
+    normal = np.array([-slope, 0.0, 1.0]) / np.hypot(slope, 1.0)
+    traj = make_traj(runs, [0.04] * 20, layers=[0] * 20)
+    traj = replace(traj, normal=np.tile(normal, (len(traj), 1)))
+    _, rep = time_trajectory(traj, LIM, TRAVEL)
+    assert rep.chained_travels == 19 and np.all(rep.lift_m == 0.0)
+    # a 0.3 mm bump on the sloped surface 0.25 mm before line 4 ends, beside the hop that
+    # follows: that hop lifts
+    bumped = [r.copy() for r in runs]
+    bumped[4][-2, 2] += 0.0003
+    traj_b = make_traj(bumped, [0.04] * 20, layers=[0] * 20)
+    traj_b = replace(traj_b, normal=np.tile(normal, (len(traj_b), 1)))
+    _, rep_b = time_trajectory(traj_b, LIM, TRAVEL)
+    assert rep_b.chained_travels == 18 and not rep_b.chained[4]
+
+
 def test_long_travels_layer_changes_and_obstacles_still_lift():
     # run 0: a bead standing 0.4 mm high at y = 0.6 mm; run 1 below it at y = 0; the 1.2 mm
     # travel from run 1's end to run 2 (y = 1.2 mm) passes over run 0's start point, lower than it

@@ -1,6 +1,7 @@
-"""Where a sample file's dips are: the turn angle of the path at each dip's slowest row, and
-whether one of the two segments there is shorter than 1 mm (an infill connector, where the
-controller's zone - and the planner's corner blend - shrinks to half the segment).
+"""Where a sample file's dips are and what limits them: the limiting constraint's share of the
+length, the turn angle of the path at each dip's slowest row, and whether one of the two segments
+there is shorter than 1 mm (an infill connector, where the controller's zone - and the planner's
+corner blend - shrinks to half the segment).
 
     python experiments/dip_corners.py FILE.gcode [FILE.gcode ...]
 
@@ -14,6 +15,7 @@ import sys
 import numpy as np
 
 from planner.pipeline import PlanOptions, plan_gcode
+from planner.timing import DIP_CAUSES
 
 BINS_DEG = (0, 30, 60, 100, 150, 181)
 
@@ -45,6 +47,9 @@ def main(paths: list[str]) -> None:
         short = np.minimum(la, lb) < 1e-3
         total = rep.extrusion_length_m
         print(f"{path}: {len(d)} dips, {100 * rep.dip_fraction:.2f} % of the extrusion length")
+        share = np.bincount(d.cause, weights=d.length_m, minlength=len(DIP_CAUSES)) / total
+        print("  by cause: " + ", ".join(f"{DIP_CAUSES[i]} {100 * share[i]:.2f} %"
+                                         for i in np.argsort(-share, kind="stable") if share[i] > 0))
         for lo, hi in zip(BINS_DEG[:-1], BINS_DEG[1:]):
             m = (turn >= lo) & (turn < hi)
             print(f"  turn {lo:3d}-{min(hi, 180):3d} deg: {m.sum():5d} dips, "

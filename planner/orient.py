@@ -286,7 +286,10 @@ def _spin_stage(cell, opts: OrientOptions, lim: Limits, xyz_m, axis, group, ds, 
         # the wrist only matters where the tool axis turns along the run: weight by the run's
         # mean turn rate squared (planar runs keep the margin-only cost)
         gst, _ = group_bounds(group)
-        turn = axis_rate_deg_mm(axis, ds) * ds
+        turn = np.zeros(len(axis))                  # deg turned on each step, inside a run
+        if len(axis) > 1:
+            dots = np.clip(np.einsum("ij,ij->i", axis[1:], axis[:-1]), -1.0, 1.0)
+            turn[1:] = np.where(group[1:] == group[:-1], np.degrees(np.arccos(dots)), 0.0)
         run_len = np.add.reduceat(ds, gst)
         rate = np.add.reduceat(turn, gst) / np.maximum(run_len, 1e-9)
         # every run has stations (its first and last point at least), in the same order

@@ -235,27 +235,39 @@ def center_joints_in_limits(q: np.ndarray, group: np.ndarray, lower: np.ndarray,
 
 def continue_runs(q: np.ndarray, group: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                   keep_rad: float) -> np.ndarray:
-    """Place each run's joints (already centred) at the 2*pi turn that continues the run before it,
-    where that keeps at least keep_rad inside the limits.
+    """Place each run's joints (already centred) at the 2*pi turn that continues the run before it
+    (as placed), where that keeps at least keep_rad inside the limits; else the centred turn.
 
     Centring each run on its own can put one run's axis 4 at +179 deg and the next at -179 deg
     (both centred equally well in a +-400 deg range): the travel between them would have to
-    turn the wrist a full turn. Turns are chained over the runs in one pass (cumulative sums);
-    a run whose chained turn would crowd a limit keeps its centred one."""
+    turn the wrist a full turn. Where no run has to keep its centred turn, the turns are chained
+    in one pass (cumulative sums); from the first run that must, the runs are placed one after
+    the other (a loop over runs, not points), since each follows where the one before really is."""
     starts, lengths = group_bounds(group)
-    if len(starts) < 2:
+    R = len(starts)
+    if R < 2:
         return q
     lasts = starts + lengths - 1
     two_pi = 2 * np.pi
     q_first, q_last = q[starts], q[lasts]
-    with np.errstate(invalid="ignore"):
-        rel = np.rint((q_last[:-1] - q_first[1:]) / two_pi)           # (R-1, 6)
-    rel = np.nan_to_num(rel)
-    chain = np.concatenate((np.zeros((1, q.shape[1])), np.cumsum(rel, axis=0)))   # (R, 6)
     qmin = np.minimum.reduceat(np.where(np.isfinite(q), q, np.inf), starts, axis=0)
     qmax = np.maximum.reduceat(np.where(np.isfinite(q), q, -np.inf), starts, axis=0)
-    moved = chain != 0
-    slack = np.minimum(qmin + two_pi * chain - lower, upper - qmax - two_pi * chain)
-    use = moved & (slack >= keep_rad)
-    k = np.where(use, chain, 0.0)
+
+    def turns(prev_last, first):
+        with np.errstate(invalid="ignore"):
+            return np.nan_to_num(np.rint((prev_last - first) / two_pi))
+
+    def fits(r, k):
+        return np.minimum(qmin[r] + two_pi * k - lower, upper - qmax[r] - two_pi * k) >= keep_rad
+
+    chain = np.concatenate((np.zeros((1, q.shape[1])),
+                            np.cumsum(turns(q_last[:-1], q_first[1:]), axis=0)))   # (R, 6)
+    ok = fits(slice(None), chain)
+    k = np.where(ok, chain, 0.0)
+    held = np.flatnonzero(~ok.all(axis=1) & (chain != 0).any(axis=1))
+    if held.size:
+        for r in range(int(held[0]), R):
+            prev_end = q_last[r - 1] + two_pi * k[r - 1] if r > 0 else q_first[r]
+            kr = turns(prev_end, q_first[r])
+            k[r] = np.where(fits(r, kr), kr, 0.0)
     return q + two_pi * np.repeat(k, lengths, axis=0)

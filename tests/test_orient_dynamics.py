@@ -97,6 +97,15 @@ def test_runs_keep_their_wrist_turn_unless_a_limit_is_near():
     q2[:, 3] = np.radians([390, 391, 32, 33, 34, 35])
     out2 = continue_runs(q2, group, lower, upper, np.radians(15.0))
     assert np.allclose(out2[2:, 3], q2[2:, 3])     # 392 + ... would exceed 385 (400 - 15)
+    # a run that keeps its own turn is where the next one continues from, not where it would
+    # have been (a reviewer's case: run 1 cannot take +360, run 2 could, but must not)
+    q3 = np.zeros((6, 6))
+    q3[:, 3] = np.radians([170, 170, -175, 30, -5, -5])
+    lim3 = lower.copy(), upper.copy()
+    lim3[0][3], lim3[1][3] = np.radians(-400), np.radians(400)
+    out3 = continue_runs(q3, group, lim3[0], lim3[1], np.radians(15.0))
+    assert np.allclose(out3[:, 3], q3[:, 3])
+    assert abs(np.degrees(out3[4, 3] - out3[3, 3])) < 40
 
 
 @pytest.fixture(scope="module")

@@ -27,9 +27,9 @@ import numpy as np
 
 from . import kinematics as kin
 from .errors import InputError
-from .orient_axis import (arc_steps_mm, axis_rate_deg_mm, clip_tilt_vector, plan_axes,
-                          seed_axes_rotation, smooth_along_runs, tilt_deg, tilt_vector,
-                          tool_rotation)
+from .orient_axis import (arc_steps_mm, axis_rate_deg_mm, axis_turn_deg, clip_tilt_vector,
+                          plan_axes, seed_axes_rotation, smooth_along_runs, tilt_deg,
+                          tilt_vector, tool_rotation)
 from .orient_spin import (Limits, center_joints_in_limits, choose_branches, continue_runs,
                           flange_targets, group_bounds, node_cost, pick_stations, score_deg,
                           sweep_scores, unwrap_groups, viterbi_spin)
@@ -286,10 +286,8 @@ def _spin_stage(cell, opts: OrientOptions, lim: Limits, xyz_m, axis, group, ds, 
         # the wrist only matters where the tool axis turns along the run: weight by the run's
         # mean turn rate squared (planar runs keep the margin-only cost)
         gst, _ = group_bounds(group)
-        turn = np.zeros(len(axis))                  # deg turned on each step, inside a run
-        if len(axis) > 1:
-            dots = np.clip(np.einsum("ij,ij->i", axis[1:], axis[:-1]), -1.0, 1.0)
-            turn[1:] = np.where(group[1:] == group[:-1], np.degrees(np.arccos(dots)), 0.0)
+        turn = axis_turn_deg(axis)                  # deg turned on each step, inside a run
+        turn[1:][group[1:] != group[:-1]] = 0.0
         run_len = np.add.reduceat(ds, gst)
         rate = np.add.reduceat(turn, gst) / np.maximum(run_len, 1e-9)
         # every run has stations (its first and last point at least), in the same order

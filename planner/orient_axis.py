@@ -230,12 +230,15 @@ def spin_of(R: np.ndarray) -> np.ndarray:
     return np.arctan2(np.einsum("ij,ij->i", x, R0[:, :, 1]), np.einsum("ij,ij->i", x, R0[:, :, 0]))
 
 
-def axis_rate_deg_mm(axis: np.ndarray, ds_mm: np.ndarray, min_step_mm: float = 0.05) -> np.ndarray:
-    """Angle change of the axis per mm on each step (0 at group starts, where ds = 0)."""
-    r = np.zeros(len(axis))
+def axis_turn_deg(axis: np.ndarray) -> np.ndarray:
+    """Angle (deg) the axis turns on each step from the point before (0 at the first point)."""
+    ang = np.zeros(len(axis))
     if len(axis) > 1:
         dots = np.clip(np.einsum("ij,ij->i", axis[1:], axis[:-1]), -1.0, 1.0)
-        ang = np.degrees(np.arccos(dots))
-        step = ds_mm[1:]
-        r[1:] = np.where(step > 0, ang / np.maximum(step, min_step_mm), 0.0)
-    return r
+        ang[1:] = np.degrees(np.arccos(dots))
+    return ang
+
+
+def axis_rate_deg_mm(axis: np.ndarray, ds_mm: np.ndarray, min_step_mm: float = 0.05) -> np.ndarray:
+    """Angle change of the axis per mm on each step (0 at group starts, where ds = 0)."""
+    return np.where(ds_mm > 0, axis_turn_deg(axis) / np.maximum(ds_mm, min_step_mm), 0.0)

@@ -740,17 +740,14 @@ def _zone_factor(k: _Knots, gr: _Grid) -> np.ndarray:
     to the next's, so |dx/ds|^2 = 1 - 2 u (1 - u) (1 - cos turn), u = 0..1 across the blend
     (cos(turn / 2) at the middle, where the polyline has its corner point)."""
     vz = np.ones(gr.s.size)
-    seg = gr.seg
-    a = np.flatnonzero(gr.part == 0)                 # blend from the knot before
-    kn = seg[a] - 1
-    wa = k.w[kn]
-    ua = 0.5 + (gr.s[a] - k.s[kn]) / np.where(wa > 0, 2.0 * wa, 1.0)
-    vz[a] = np.where(wa > 0, np.sqrt(np.maximum(1.0 - 2.0 * ua * (1.0 - ua) * k.cz[kn], 0.0)), 1.0)
-    c = np.flatnonzero(gr.part == 2)                 # blend to the knot ending this segment
-    kn = seg[c]
-    wc = k.w[kn]
-    uc = (gr.s[c] - (k.s[kn] - wc)) / np.where(wc > 0, 2.0 * wc, 1.0)
-    vz[c] = np.where(wc > 0, np.sqrt(np.maximum(1.0 - 2.0 * uc * (1.0 - uc) * k.cz[kn], 0.0)), 1.0)
+    part = gr.part
+    g = np.flatnonzero((part == 0) | (part == 2))
+    # the blend's knot: the segment's start for the half after it, its end for the half before;
+    # s - s_knot runs over [-w, w] across the blend either way
+    kn = np.where(part[g] == 0, gr.seg[g] - 1, gr.seg[g])
+    w = k.w[kn]
+    u = 0.5 + (gr.s[g] - k.s[kn]) / np.where(w > 0, 2.0 * w, 1.0)
+    vz[g] = np.where(w > 0, np.sqrt(np.maximum(1.0 - 2.0 * u * (1.0 - u) * k.cz[kn], 0.0)), 1.0)
     return np.maximum(vz, 1e-3)
 
 
@@ -798,8 +795,7 @@ def _time_runs(k: _Knots, lim: TimingLimits, solver: str):
     # where the speed has to come down and up again within the blend: one interval per half
     # (constant s-ddot, limits imposed at its ends) can then only take it through zero, so such
     # blends get a few intervals more
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tight = (np.abs(k.c) * (k.feed ** 2)[:, None] > acc[None, :]).any(axis=1)
+    tight = (np.abs(k.c) * (k.feed ** 2)[:, None] > acc[None, :]).any(axis=1)
     gr = _grid(k, lim.grid_step_m, np.where(tight, lim.tight_blend_intervals, 1))
     vz = _zone_factor(k, gr) if lim.corner_path_speed else None
     vcap, feed2, jv = _velocity_caps(k, gr, vel, lim.blend_speed_m_s, vz)
@@ -839,10 +835,10 @@ def _block_stats(k: _Knots, gr: _Grid, sol: dict, tcp_acc: float) -> dict:
     """Speed statistics (lengths, worst errors) and the dips of one block of motions; dips are
     given by knot index (the knot ending the segment) and motion index, local to the block."""
     dd = _dips(k, gr, sol, tcp_acc)
-    iv, feed_iv, sd = dd["iv"], dd["feed_iv"], sol["v"]
+    iv, feed_iv, v = dd["iv"], dd["feed_iv"], sol["v"]
     # real length of each interval: the zero-length floor does not count as extrusion
     real = gr.delta[iv] * (k.seg_len[gr.seg[iv]] > 0)
-    err = np.maximum(np.abs(sd[iv] - feed_iv), np.abs(sd[iv + 1] - feed_iv)) / feed_iv
+    err = np.maximum(np.abs(v[iv] - feed_iv), np.abs(v[iv + 1] - feed_iv)) / feed_iv
     ok = err <= SPEED_TOL + 1e-12
     flags = []
     for sel in (dd["ramp"], ~dd["ramp"]):
@@ -855,13 +851,13 @@ def _block_stats(k: _Knots, gr: _Grid, sol: dict, tcp_acc: float) -> dict:
     out = dict(total=float(real.sum()), ok=float(real[ok].sum()), ramp=float(real[in_ramp].sum()),
                dip=float(real[in_dip].sum()),
                max_err=float(err[outside].max()) if outside.any() else 0.0,
-               over=float(np.max((np.maximum(sd[iv], sd[iv + 1]) - feed_iv) / feed_iv)) if iv.size else 0.0)
+               over=float(np.max((np.maximum(v[iv], v[iv + 1]) - feed_iv) / feed_iv)) if iv.size else 0.0)
     dsel = ~dd["ramp"]
     st, en = dd["start"][dsel], dd["end"][dsel]
     if st.size:
         # slowest grid point of each dip (over both ends of its intervals)
-        lo_pt = np.minimum(sd[iv], sd[iv + 1])
-        which = np.where(sd[iv] <= sd[iv + 1], iv, iv + 1)
+        lo_pt = np.minimum(v[iv], v[iv + 1])
+        which = np.where(v[iv] <= v[iv + 1], iv, iv + 1)
         cnt = en - st + 1
         rid = np.repeat(np.arange(st.size), cnt)
         firstm = np.concatenate(([0], np.cumsum(cnt)[:-1]))
@@ -873,7 +869,7 @@ def _block_stats(k: _Knots, gr: _Grid, sol: dict, tcp_acc: float) -> dict:
             own = own / sol["vz"][gmin] ** 2
         causes = _dip_causes(gr, sol, gmin, own, tcp_acc)
         out["dips"] = dict(run=gr.run[iv[st]], k_start=gr.seg[iv[st]], k_end=gr.seg[iv[en]],
-                           s=gr.s[gmin], length=dd["length"][dsel], vmin=sd[gmin], feed=feed_iv[st],
+                           s=gr.s[gmin], length=dd["length"][dsel], vmin=v[gmin], feed=feed_iv[st],
                            cause=causes)
     else:
         e = np.zeros(0)
@@ -952,10 +948,10 @@ def _time_blocks(k: _Knots, lim: TimingLimits, solver: str, keep_profile: bool =
 def _dips(k: _Knots, gr: _Grid, sol: dict, tcp_acc: float):
     """Slow regions (v < 98 % feed) on the extruding intervals of each motion: ramps touch a
     motion end (where the robot stands), dips are the rest (chained travels only split them)."""
-    sd = sol["v"]
+    v = sol["v"]
     iv = np.flatnonzero(gr.has_iv & k.ext[gr.seg])
     feed = k.feed[gr.seg[iv]]
-    lo = np.minimum(sd[iv], sd[iv + 1])
+    lo = np.minimum(v[iv], v[iv + 1])
     slow = lo < (1.0 - SPEED_TOL) * feed
     # regions of consecutive slow extruding intervals inside one motion
     cut = (gr.run[iv[1:]] != gr.run[iv[:-1]]) | (iv[1:] != iv[:-1] + 1)

@@ -288,10 +288,16 @@ def _rot(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
 def fk(robot: Robot, q) -> np.ndarray:
     """tool0 in the base frame, closed-form OPW, vectorised: (N, 6) rad -> (N, 4, 4) m."""
     q, single = _batch_q(q)
-    T = np.empty((q.shape[0], 4, 4))
-    for s in range(0, q.shape[0], _BLOCK):
-        _fk_block(robot, q[s:s + _BLOCK], T[s:s + _BLOCK])
+    T = _in_blocks(_fk_block, robot, q, np.empty((q.shape[0], 4, 4)))
     return T[0] if single else T
+
+
+def _in_blocks(block_fn, robot: Robot, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """block_fn(robot, x_block, out_block) over blocks of _BLOCK rows: the temporaries stay in
+    cache (and out of fresh, page-faulting allocations)."""
+    for s in range(0, x.shape[0], _BLOCK):
+        block_fn(robot, x[s:s + _BLOCK], out[s:s + _BLOCK])
+    return out
 
 
 def _fk_block(robot: Robot, q: np.ndarray, T: np.ndarray) -> None:
@@ -433,10 +439,7 @@ def ik(robot: Robot, T) -> np.ndarray:
     branch (see the module doc), NaN where a branch has no solution. Joints wrapped to [-pi, pi);
     ik_in_limits picks the +-360 deg equivalents."""
     Tb, single = _batch_T(T)
-    out = np.empty((Tb.shape[0], 8, 6))
-    # blocks keep the temporaries in cache (and out of fresh, page-faulting allocations)
-    for s in range(0, Tb.shape[0], _BLOCK):
-        _ik_block(robot, Tb[s:s + _BLOCK], out[s:s + _BLOCK])
+    out = _in_blocks(_ik_block, robot, Tb, np.empty((Tb.shape[0], 8, 6)))
     return out[0] if single else out
 
 

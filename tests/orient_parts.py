@@ -54,11 +54,16 @@ def wing(chord: float = 80.0, span: float = 40.0, t: float = 0.15, layers: int =
             if j % 2:
                 x = x[::-1]
             yy = np.full_like(x, y)
-            z, nn = surf(x, yy, L)
-            runs.append(np.stack([x + centre[0], yy + centre[1], z], axis=1))
-            normals.append(nn)
-            layer_of.append(L)
+            _add_run(runs, normals, layer_of, surf, x, yy, L, centre)
     return build(runs, normals, layer_of)
+
+
+def _add_run(runs, normals, layer_of, surf, x, y, layer, centre):
+    """One run on the surface at xy (mm, part frame) and its exact normals, moved to centre."""
+    z, nn = surf(x, y, layer)
+    runs.append(np.stack([x + centre[0], y + centre[1], z], axis=1))
+    normals.append(nn)
+    layer_of.append(layer)
 
 
 def _layout(surf, size, layers, step_mm, spacing_mm, centre, outline):
@@ -77,10 +82,7 @@ def _layout(surf, size, layers, step_mm, spacing_mm, centre, outline):
                                     [-h]])
                 y = np.concatenate([np.full_like(edge, -h), edge, np.full_like(edge, h), -edge,
                                     [-h]])
-            z, nn = surf(x, y, L)
-            runs.append(np.stack([x + centre[0], y + centre[1], z], axis=1))
-            normals.append(nn)
-            layer_of.append(L)
+            _add_run(runs, normals, layer_of, surf, x, y, L, centre)
         inner = size - 1.5
         for j, y0 in enumerate(np.arange(-inner + spacing_mm / 2, inner, spacing_mm)):
             half = np.sqrt(max(inner ** 2 - y0 ** 2, 0.0)) if outline == "circle" else inner
@@ -90,10 +92,7 @@ def _layout(surf, size, layers, step_mm, spacing_mm, centre, outline):
             if j % 2:
                 x = x[::-1]
             y = np.full_like(x, y0)
-            z, nn = surf(x, y, L)
-            runs.append(np.stack([x + centre[0], y + centre[1], z], axis=1))
-            normals.append(nn)
-            layer_of.append(L)
+            _add_run(runs, normals, layer_of, surf, x, y, L, centre)
     return build(runs, normals, layer_of)
 
 

@@ -21,11 +21,13 @@ sys.path.insert(0, str(ROOT / "tests"))
 import orient_parts  # noqa: E402
 
 from planner import kinematics as kin  # noqa: E402
-from planner.orient import (OrientOptions, _finish_joints, _groups, _slack_deg,  # noqa: E402
-                            place, plan_orientation)
-from planner.orient_axis import (arc_steps_mm, axis_rate_deg_mm, tilt_deg,  # noqa: E402
+from planner.orient import OrientOptions, place, plan_orientation  # noqa: E402
+from planner.orient.joints import finish_joints as _finish_joints  # noqa: E402
+from planner.orient.joints import slack_deg as _slack_deg  # noqa: E402
+from planner.orient.runs import groups_of as _groups  # noqa: E402
+from planner.orient.axis import (arc_steps_mm, axis_rate_deg_mm, tilt_deg,  # noqa: E402
                                  tool_rotation)
-from planner.orient_spin import Limits, flange_targets, sweep_scores  # noqa: E402
+from planner.orient.spin import Limits, flange_targets, sweep_scores  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "gcode"
 

@@ -13,13 +13,21 @@ import numpy as np
 
 # reasons a target cannot be executed, stored as codes in `Trajectory.unreachable`
 REACH_OK = 0
-REACH_POSITION = 1      # TCP out of the robot's reach for every orientation in the cone
-REACH_TILT = 2          # no orientation within --max-tilt reaches it
-REACH_JOINT_LIMIT = 3   # reachable only beyond a joint limit (with margin)
+REACH_POSITION = 1      # the TCP point is out of the robot's reach for every tool axis
+REACH_TILT = 2          # reachable only with the tool axis outside the --max-tilt cone
+REACH_JOINT_LIMIT = 3   # some joint limit (with margin) binds; JOINT_LIMIT_CODE[j] says which
 REACH_WRIST = 4         # reachable only with |q5| under the wrist margin
-REACH_BRANCH = 5        # no single IK branch serves the whole extrusion run
-REACH_REASONS = ("ok", "position out of reach", "tilt above limit", "joint limit",
-                 "wrist singularity", "branch change inside run")
+REACH_BRANCH = 5        # the run's IK branch has no solution here (another branch has)
+REACH_COLLISION = 6     # every orientation that reaches it collides
+REACH_JOINT = 7         # codes 7..12: joint limit J1..J6 (the joint that actually fails)
+REACH_REASONS = ("ok", "out of reach", "tilt limit", "joint limit", "wrist singularity",
+                 "branch change inside run", "collision") + tuple(
+                     f"joint limit J{j}" for j in range(1, 7))
+
+
+def joint_limit_code(joint: np.ndarray) -> np.ndarray:
+    """REACH_* code of a failing joint index (0..5)."""
+    return (REACH_JOINT + np.asarray(joint)).astype(np.int8)
 
 
 @dataclass(frozen=True)

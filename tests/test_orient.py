@@ -16,10 +16,10 @@ from planner import kinematics as kin  # noqa: E402
 from planner.casadi_kin import fk_function, fk_numeric  # noqa: E402
 from planner.errors import InputError  # noqa: E402
 from planner.orient import OrientOptions, place, plan_orientation  # noqa: E402
-from planner.orient_axis import (arc_steps_mm, clip_tilt_vector, plan_axes,  # noqa: E402
+from planner.orient.axis import (arc_steps_mm, clip_tilt_vector, plan_axes,  # noqa: E402
                                  seed_axes_rotation, smooth_along_runs, spin_of, tilt_vector,
                                  tool_rotation)
-from planner.orient_spin import center_joints_in_limits, unwrap_groups, viterbi_spin  # noqa: E402
+from planner.orient.spin import center_joints_in_limits, unwrap_groups, viterbi_spin  # noqa: E402
 from planner.trajectory import REACH_POSITION  # noqa: E402
 
 MAX_TILT = 40.0
@@ -276,7 +276,7 @@ def test_far_placement_is_reported_not_raised(cell):
     assert (traj.unreachable == REACH_POSITION).all()
     assert rep.unreachable_count == len(traj)
     first = rep.unreachable[0]
-    assert first["reason"] == "position out of reach" and len(first["xyz_mm"]) == 3
+    assert first["reason"] == "out of reach" and len(first["xyz_mm"]) == 3
 
 
 def test_clip_and_seed_baselines(cell):
@@ -325,11 +325,12 @@ def test_bad_options_are_input_errors(cell):
 
 
 @pytest.mark.parametrize("kw, reason", [
-    (dict(joint_margin_deg=100.0), "joint limit"),       # J5 keeps 45 deg of range: not enough
+    (dict(joint_margin_deg=100.0), "joint limit J"),     # J3 and J5 keep too little range
     (dict(wrist_margin_deg=125.0), "wrist singularity"),  # beyond the J5 range itself
 ])
 def test_reasons_for_unreachable_points(cell, kw, reason):
     tp, nr = orient_parts.saddle(layers=1, half=10.0)
     traj, rep = plan_orientation(tp, nr, cell, OrientOptions(**kw))
     assert rep.unreachable_count == len(traj)
-    assert {u["reason"] for u in rep.unreachable} == {reason}
+    assert {u["reason"][:len(reason)] for u in rep.unreachable} == {reason}
+    assert not any(u["alone_reachable"] for u in rep.unreachable)

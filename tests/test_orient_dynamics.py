@@ -11,8 +11,8 @@ from planner.cell import load_cell
 from planner.gcode import read_gcode
 from planner.normals import NormalOptions, estimate_normals
 from planner.orient import OrientOptions, plan_orientation
-from planner.orient_axis import arc_steps_mm, smooth_along_runs
-from planner.orient_spin import continue_runs
+from planner.orient.axis import arc_steps_mm, smooth_along_runs
+from planner.orient.spin import continue_runs
 from planner.pipeline import PlanOptions, timing_setup
 from planner.timing import time_trajectory
 

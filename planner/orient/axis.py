@@ -16,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import solve_banded
 
+from .runs import arc_steps_mm
+
 DOWN = np.array([0.0, 0.0, -1.0])
 
 
@@ -52,32 +54,12 @@ def clip_tilt_vector(p: np.ndarray, max_tilt_rad: float) -> tuple[np.ndarray, np
     return p * scale[:, None], out
 
 
-def arc_steps_mm(xyz_mm: np.ndarray, group: np.ndarray) -> np.ndarray:
-    """Length of the step from point i-1 to i inside the same group (0 at a group's first point)."""
-    ds = np.zeros(len(xyz_mm))
-    if len(xyz_mm) > 1:
-        ds[1:] = np.linalg.norm(np.diff(xyz_mm, axis=0), axis=1)
-        ds[1:][group[1:] != group[:-1]] = 0.0
-    return ds
-
-
-def smooth_along_runs(values: np.ndarray, ds_mm: np.ndarray, group: np.ndarray,
-                      length_mm: float, weight: np.ndarray | None = None,
-                      min_step_mm: float = 1e-3, curve_mm: float = 0.0) -> np.ndarray:
-    """Minimise  sum_i w_i |x_i - v_i|^2 + L^2 sum_edges |x_i - x_{i-1}|^2 / ds
-                 + C^4 sum_interior |x''_i|^2 h_i  per group.
-
-    w_i is the arc length a point stands for (half its two steps), so the result does not depend on
-    how densely the slicer sampled the path. The curvature term (C = curve_mm, x'' the divided
-    second difference, h_i the half sum of its two steps) penalises changes of the rate dx/ds: it
-    keeps a steady turn as it is and removes the wobble that the robot's wrist would have to
-    accelerate through; without it (C = 0) the result is a convex combination of the values.
-    `values` (N,k); one banded solve for all groups.
-    """
-    v = np.asarray(values, float)
-    n = len(v)
-    if n == 0 or (length_mm <= 0 and curve_mm <= 0):
-        return v.copy()
+def _energy_bands(ds_mm: np.ndarray, group: np.ndarray, length_mm: float,
+                  weight: np.ndarray | None, min_step_mm: float,
+                  curve_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Banded matrix (solve_banded layout, bands +2 .. -2) of the smoothing energy and the point
+    weights w: the energy of x is x^T M x - 2 (w v)^T x + const (see smooth_along_runs)."""
+    n = len(ds_mm)
     same = np.zeros(n, bool)
     same[1:] = group[1:] == group[:-1]
     step = np.maximum(ds_mm, min_step_mm)
@@ -91,7 +73,7 @@ def smooth_along_runs(values: np.ndarray, ds_mm: np.ndarray, group: np.ndarray,
         w = w * weight
     cn = np.zeros(n)
     cn[:-1] = c[1:]                                      # coupling to the next point
-    ab = np.zeros((5, n))                                # bands +2 .. -2 (solve_banded layout)
+    ab = np.zeros((5, n))
     ab[1, 1:] = -c[1:]
     ab[2] = w + c + cn
     ab[3, :-1] = -c[1:]
@@ -125,21 +107,105 @@ def smooth_along_runs(values: np.ndarray, ds_mm: np.ndarray, group: np.ndarray,
         ab[3, :-1] += up1[:-1]
         ab[0, 2:] += up2[:-2]
         ab[4, :-2] += up2[:-2]
+    return ab, w
+
+
+def smooth_along_runs(values: np.ndarray, ds_mm: np.ndarray, group: np.ndarray,
+                      length_mm: float, weight: np.ndarray | None = None,
+                      min_step_mm: float = 1e-3, curve_mm: float = 0.0) -> np.ndarray:
+    """Minimise  sum_i w_i |x_i - v_i|^2 + L^2 sum_edges |x_i - x_{i-1}|^2 / ds
+                 + C^4 sum_interior |x''_i|^2 h_i  per group.
+
+    w_i is the arc length a point stands for (half its two steps), so the result does not depend on
+    how densely the slicer sampled the path. The curvature term (C = curve_mm, x'' the divided
+    second difference, h_i the half sum of its two steps) penalises changes of the rate dx/ds: it
+    keeps a steady turn as it is and removes the wobble that the robot's wrist would have to
+    accelerate through; without it (C = 0) the result is a convex combination of the values.
+    `values` (N,k); one banded solve for all groups.
+    """
+    v = np.asarray(values, float)
+    n = len(v)
+    if n == 0 or (length_mm <= 0 and curve_mm <= 0):
+        return v.copy()
+    ab, w = _energy_bands(ds_mm, group, length_mm, weight, min_step_mm, curve_mm)
     rhs = v * w[:, None] if v.ndim == 2 else v * w
     return solve_banded((2, 2), ab, rhs, check_finite=False)
 
 
+def _bands_to_sparse(ab: np.ndarray, rows: np.ndarray):
+    from scipy import sparse
+    n = ab.shape[1]
+    diags = {d: ab[2 - d] for d in (-2, -1, 0, 1, 2)}   # M[i, i + d] stored at column i + d
+    data = np.stack([diags[d] for d in (-2, -1, 0, 1, 2)])
+    M = sparse.dia_matrix((data, [-2, -1, 0, 1, 2]), shape=(n, n)).tocsr()
+    return M[rows][:, rows]
+
+
+def cone_qp(M, b: np.ndarray, tmax: float, fixed: np.ndarray, fixed_p: np.ndarray,
+            max_rounds: int = 8) -> tuple[np.ndarray, int]:
+    """min x^T M x - 2 b^T x over tilt vectors x (m,2) with x_i = fixed_p_i where `fixed` and
+    |x_i| <= tmax elsewhere, by OSQP.
+
+    The disc is a cone and OSQP takes linear constraints: each point that leaves the disc gets
+    the tangent half-plane at its own azimuth (u_i . x_i <= tmax), moved to where the solution
+    sits until no point is outside (cutting planes: a handful of warm-started solves).
+    Returns (x, solves)."""
+    import osqp
+    from scipy import sparse
+    m = M.shape[0]
+    P = sparse.triu(sparse.block_diag((M, M)), format="csc") * 2.0
+    q = -2.0 * np.concatenate((b[:, 0], b[:, 1]))
+    fi = np.flatnonzero(fixed)
+    eq = sparse.csc_matrix((np.ones(2 * fi.size), (np.arange(2 * fi.size),
+                                                   np.concatenate((fi, fi + m)))),
+                           shape=(2 * fi.size, 2 * m))
+    eq_v = np.concatenate((fixed_p[fi, 0], fixed_p[fi, 1]))
+    active = np.zeros(m, bool)
+    az = np.zeros(m)
+    x = None
+    solves = 0
+    for _ in range(max_rounds):
+        idx = np.flatnonzero(active)
+        k = idx.size
+        cut = sparse.csc_matrix((np.concatenate((np.cos(az[idx]), np.sin(az[idx]))),
+                                 (np.tile(np.arange(k), 2), np.concatenate((idx, idx + m)))),
+                                shape=(k, 2 * m))
+        A = sparse.vstack((eq, cut), format="csc")
+        lo = np.concatenate((eq_v, np.full(k, -np.inf)))
+        hi = np.concatenate((eq_v, np.full(k, tmax)))
+        solver = osqp.OSQP()
+        solver.setup(P, q, A, lo, hi, verbose=False, eps_abs=1e-10, eps_rel=1e-10,
+                     max_iter=50000, polishing=False)
+        if x is not None:
+            solver.warm_start(x=x)
+        res = solver.solve(raise_error=False)
+        solves += 1
+        x = np.asarray(res.x, float)
+        if not np.all(np.isfinite(x)):       # never expected on this convex QP; stay safe
+            raise RuntimeError(f"OSQP failed on the tilt-cone QP: {res.info.status}")
+        r = np.hypot(x[:m], x[m:])
+        over = (r > tmax * (1 + 1e-7)) & ~fixed
+        if not over.any():
+            break
+        # a cut moves to the azimuth where its point now presses on the disc
+        new = over | active
+        az[new] = np.where(r[new] > 0.5 * tmax, np.arctan2(x[m:], x[:m])[new], az[new])
+        active = new
+    return np.stack((x[:m], x[m:]), axis=1), solves
+
+
 def plan_axes(normal: np.ndarray, xyz_mm: np.ndarray, group: np.ndarray, max_tilt_deg: float,
               smooth_mm: float, curve_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Tool axis per point: d* clipped to the cone and smoothed along each run.
+    """Tool axis per point: d* clipped to the cone and smoothed along each run, inside the cone.
 
-    Two banded solves. The first smooths the clipped wanted tilt vectors, which gives every
-    point whose d* is outside the cone a smooth azimuth. Those points are then held (by a weight
-    that makes them Dirichlet conditions) on the cone boundary at that azimuth, and the second
-    solve smooths the rest against them: the axis reaches the boundary over a smoothing length
-    rather than in one step, even next to an isolated outlier normal. Without the curvature term
-    both solutions are convex combinations of points of the disc, so no point leaves the cone; with
-    it a point may overshoot slightly and is projected back onto the cone.
+    The first banded solve smooths the clipped wanted tilt vectors, which gives every point
+    whose d* is outside the cone a smooth azimuth. Those points are then held on the cone
+    boundary at that azimuth, and the rest is smoothed against them: the axis reaches the
+    boundary over a smoothing length rather than in one step, even next to an isolated outlier.
+    Without the curvature term that is one more banded solve whose result is a convex combination
+    of points of the disc. The curvature term can overshoot where the wanted axis bends sharply;
+    the runs where it does are solved as a sparse QP with the cone as a hard constraint
+    (cone_qp, OSQP) rather than projected back after smoothing, which would put a kink there.
     Returns (axis (N,3), mask of points whose d* is outside the cone)."""
     tmax = np.radians(max_tilt_deg)
     p0, clipped = clip_tilt_vector(tilt_vector(-np.asarray(normal, float)), tmax)
@@ -153,7 +219,14 @@ def plan_axes(normal: np.ndarray, xyz_mm: np.ndarray, group: np.ndarray, max_til
     target[keep_az] = p1[keep_az] * (tmax / r1[keep_az])[:, None]
     weight = np.where(clipped, 1e9, 1.0)
     p = smooth_along_runs(target, ds, group, smooth_mm, weight=weight, curve_mm=curve_mm)
-    p, _ = clip_tilt_vector(p, tmax)                     # rounding, or a curvature overshoot
+    r = np.hypot(p[:, 0], p[:, 1])
+    over = (r > tmax * (1 + 1e-9)) & ~clipped
+    if over.any():
+        rows = np.flatnonzero(np.isin(group, np.unique(group[over])))
+        ab, w = _energy_bands(ds, group, smooth_mm, None, 1e-3, curve_mm)
+        p[rows], _ = cone_qp(_bands_to_sparse(ab, rows), p0[rows] * w[rows, None], tmax,
+                             clipped[rows], target[rows])
+    p, _ = clip_tilt_vector(p, tmax)                     # solver tolerance
     r = np.hypot(p[:, 0], p[:, 1])
     on = clipped & (r > 1e-12)
     p[on] *= (tmax / r[on])[:, None]                     # exactly on the boundary

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .orient_axis import tool_rotation
+from .axis import axis_turn_deg, smooth_along_runs, tool_rotation
+from .runs import group_bounds, interp_by_group
 
 BIG = 1e6
 
@@ -91,16 +92,6 @@ def sweep_scores(kin, cell, xyz_m: np.ndarray, axis: np.ndarray, spins: np.ndarr
     return out
 
 
-def group_bounds(group: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Start index and length of each run of equal consecutive values."""
-    n = len(group)
-    if n == 0:
-        return np.zeros(0, int), np.zeros(0, int)
-    starts = np.flatnonzero(np.concatenate(([True], group[1:] != group[:-1])))
-    lengths = np.diff(np.concatenate((starts, [n])))
-    return starts, lengths
-
-
 def pick_stations(s_mm: np.ndarray, group: np.ndarray, station_mm: float,
                   max_per_run: int) -> np.ndarray:
     """Indices of stations: every station_mm of arc length per run, first and last points too."""
@@ -117,13 +108,17 @@ def pick_stations(s_mm: np.ndarray, group: np.ndarray, station_mm: float,
     return np.flatnonzero(keep)
 
 
-def choose_branches(best: np.ndarray, sgroup: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def choose_branches(best: np.ndarray, sgroup: np.ndarray,
+                    exclude: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per station-run (contiguous in sgroup): the branch feasible at most stations, then the one
     with the largest worst-station margin; among branches feasible everywhere, the branch that is
     feasible everywhere in most runs is preferred (fewer reconfigurations between runs).
 
-    best: (S, B) best score over spins. Returns (branch per run, feasible-everywhere per run)."""
+    best: (S, B) best score over spins; exclude (R, B) bool: branches a run must not take.
+    Returns (branch per run, feasible-everywhere per run)."""
     starts, lengths = group_bounds(sgroup)
+    if exclude is not None:
+        best = np.where(np.repeat(exclude, lengths, axis=0), -np.inf, best)
     ok = best >= 0
     count = np.add.reduceat(ok.astype(np.int64), starts, axis=0)          # (R, B)
     worst = np.minimum.reduceat(np.where(np.isfinite(best), best, -BIG), starts, axis=0)
@@ -271,3 +266,57 @@ def continue_runs(q: np.ndarray, group: np.ndarray, lower: np.ndarray, upper: np
             kr = turns(prev_end, q_first[r])
             k[r] = np.where(fits(r, kr), kr, 0.0)
     return q + two_pi * np.repeat(k, lengths, axis=0)
+
+
+def plan_spins(kin, cell, opts, lim: Limits, xyz_m: np.ndarray, axis: np.ndarray,
+               group: np.ndarray, ds: np.ndarray, s_mm: np.ndarray, fixed_spin: bool,
+               exclude: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """Stations, sweep, per-run branch and spin (continuous, per point).
+
+    fixed_spin: one spin for the whole run (the clip baseline). exclude (R, 8): branches each run
+    must not take (the search tries the next best branch of a failing run this way).
+    Returns (spin (N,), branch (N,), stations)."""
+    spins = np.linspace(-np.pi, np.pi, opts.n_spins, endpoint=False)
+    st = pick_stations(s_mm, group, opts.station_mm, opts.max_stations_per_run)
+    use_wrist = opts.wrist_weight > 0 and opts.wrist_comfort_deg > 0 and not fixed_spin
+    wrist = np.empty((len(st), len(spins), 8), np.float32) if use_wrist else None
+    score = sweep_scores(kin, cell, xyz_m[st], axis[st], spins, lim, wrist_deg=wrist)  # (S, K, 8)
+    sgroup = group[st]
+    starts, lengths = group_bounds(sgroup)
+    sizes = group_bounds(group)[1]
+    if exclude is not None:
+        score = np.where(np.repeat(exclude, lengths, axis=0)[:, None, :], -np.inf, score)
+    if fixed_spin:
+        # one spin for the whole run: the (spin, branch) with the best worst-station margin
+        okc = np.add.reduceat((score >= 0).astype(np.int64), starts, axis=0)   # (R, K, B)
+        worst = np.minimum.reduceat(np.where(np.isfinite(score), score, -1e6), starts, axis=0)
+        key = (okc * 1e4 + np.clip(worst, -999, 999)).reshape(len(starts), -1)
+        kb = np.argmax(key, axis=1)
+        k_run, b_run = kb // score.shape[2], kb % score.shape[2]
+        return np.repeat(spins[k_run], sizes), np.repeat(b_run, sizes), len(st)
+    best = score.max(axis=1)                                              # (S, B)
+    b_run, _ = choose_branches(best, sgroup)
+    b_st = np.repeat(b_run, lengths)
+    sc = np.take_along_axis(score, b_st[:, None, None], axis=2)[:, :, 0]    # (S, K)
+    ds_st = np.zeros(len(st))
+    ds_st[1:] = np.diff(s_mm[st])
+    ds_st[np.concatenate(([True], sgroup[1:] != sgroup[:-1]))] = 0.0
+    wr = weight = None
+    if use_wrist:
+        wr = np.take_along_axis(wrist, b_st[:, None, None], axis=2)[:, :, 0]
+        # the wrist only matters where the tool axis turns along the run: weight by the run's
+        # mean turn rate squared (planar runs keep the margin-only cost)
+        gst, _ = group_bounds(group)
+        turn = axis_turn_deg(axis)                  # deg turned on each step, inside a run
+        turn[1:][group[1:] != group[:-1]] = 0.0
+        run_len = np.add.reduceat(ds, gst)
+        rate = np.add.reduceat(turn, gst) / np.maximum(run_len, 1e-9)
+        # every run has stations (its first and last point at least), in the same order
+        weight = opts.wrist_weight * np.repeat(rate ** 2, lengths)[:, None]
+    cost = node_cost(sc, opts.comfort_deg, wr, opts.wrist_comfort_deg, weight)
+    k = viterbi_spin(cost, ds_st, sgroup, spins, opts.spin_weight)
+    spin_st = unwrap_groups(spins[k], sgroup)
+    spin = interp_by_group(s_mm, group, st, spin_st)
+    if opts.spin_smooth_mm > 0:
+        spin = smooth_along_runs(spin, ds, group, opts.spin_smooth_mm)
+    return spin, np.repeat(b_run, sizes), len(st)

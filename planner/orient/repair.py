@@ -1,0 +1,290 @@
+"""Repair stage: the joint-space CasADi problem, solved by IPOPT on windows of points.
+
+The fast stages (axis, spin, joints) leave some points unreachable or close to a limit; here the
+joints of a window of such points are optimised directly.
+
+Variables are the joints q_i of every point of the window (the branch is the one of the warm
+start, kept by the bounds on q5 and by starting there). Constraints: the TCP position equals the
+path point, the tool axis stays inside the tilt cone, joints inside the margin-shrunk limits and
+|q5| above the wrist margin. Objective: stay near the axis chosen by the axis stage, a smooth axis
+per mm of path and small joint steps (which also keeps the spin smooth). The first/last point of a
+window can be pinned to its current joints so that consecutive windows join without a kink.
+
+Every point below the margin is tried, however far it is from feasible and whether or not it has
+joints at all (NaN: warm start from the run's reachable neighbours, else from a spin sweep on the
+run's branch). A window that fails is tried again larger and with more iterations before its
+points are left to the next strategy of the search (planner.orient.search).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RefineWeights:
+    axis: float = 1.0          # |z - z_ref|^2 per point
+    axis_smooth_mm: float = 1.0  # L^2 |dz|^2 / ds per step (L in mm)
+    joint_step: float = 0.05   # |dq|^2 per step (rad^2)
+
+
+SIZES = (8, 16, 32, 64, 128, 256, 512, 1024)   # NLPs are built for these window lengths only
+
+
+class WindowSolver:
+    """NLPs built once per (window length, iteration budget) and reused (CasADi building is the
+    slow part). A window is padded to the next built length with copies of its last point, which
+    do not weigh on the real points (no smoothness coupling to them)."""
+
+    def __init__(self, fk_tcp: ca.Function, weights: RefineWeights = RefineWeights()):
+        self.fk = fk_tcp
+        self.w = weights
+        self._cache: dict[tuple[int, int], ca.Function] = {}
+
+    def _solver(self, n: int, max_iter: int) -> ca.Function:
+        key = (n, max_iter)
+        if key in self._cache:
+            return self._cache[key]
+        Q = ca.SX.sym("q", 6, n)
+        P = ca.SX.sym("p", 3, n)          # target TCP positions (base frame)
+        Z = ca.SX.sym("z", 3, n)          # reference tool axes (base frame)
+        E = ca.SX.sym("e", max(n - 1, 1))  # per-step axis smoothness weight L^2 / ds
+        J = ca.SX.sym("j", max(n - 1, 1))  # per-step joint-step weight
+        D = ca.SX.sym("d", 3)             # -wobj z in the base frame
+        pos, rot = self.fk.map(n)(Q)
+        # map stacks the 3x3 outputs horizontally: the tool z column of point i is column 3i+2
+        z = rot[:, [3 * i + 2 for i in range(n)]]
+        f = self.w.axis * ca.sumsqr(z - Z)
+        if n > 1:
+            dz = z[:, 1:] - z[:, :-1]
+            f += ca.sum2(ca.sum1(dz * dz) * E[: n - 1].T)
+            dq = Q[:, 1:] - Q[:, :-1]
+            f += ca.sum2(ca.sum1(dq * dq) * J[: n - 1].T)
+        g = ca.vertcat(ca.vec(pos - P), (D.T @ z).T)
+        nlp = {"x": ca.vec(Q), "p": ca.vertcat(ca.vec(P), ca.vec(Z), E, J, D), "f": f, "g": g}
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.max_iter": max_iter, "ipopt.tol": 1e-10,
+                "ipopt.constr_viol_tol": 1e-11, "ipopt.acceptable_iter": 0,
+                "ipopt.bound_relax_factor": 0.0, "ipopt.mu_strategy": "adaptive"}
+        s = ca.nlpsol(f"repair{n}_{max_iter}", "ipopt", nlp, opts)
+        self._cache[key] = s
+        return s
+
+    def solve(self, q0: np.ndarray, p_target: np.ndarray, z_ref: np.ndarray, ds_mm: np.ndarray,
+              down: np.ndarray, cos_tilt: float, lower: np.ndarray, upper: np.ndarray,
+              pin_first: bool, pin_last: bool, max_iter: int = 100) -> tuple[np.ndarray, bool]:
+        """One window: q0 (m,6) warm start (finite), targets (m,3), reference axes (m,3), ds (m,)."""
+        m = len(q0)
+        n = next((k for k in SIZES if k >= m), None)
+        if n is None:
+            raise ValueError(f"window of {m} points is longer than {SIZES[-1]}")
+        pad = n - m
+        rep = np.concatenate((np.arange(m), np.full(pad, m - 1)))
+        s = self._solver(n, max_iter)
+        lbx = np.tile(lower, (n, 1))
+        ubx = np.tile(upper, (n, 1))
+        q0 = q0[rep]
+        q0c = np.clip(q0, lbx, ubx)
+        if pin_first:
+            lbx[0] = ubx[0] = q0[0]
+        if pin_last:
+            lbx[m - 1:] = q0[m - 1]
+            ubx[m - 1:] = q0[m - 1]
+        L2 = self.w.axis_smooth_mm ** 2
+        E = np.zeros(max(n - 1, 1))
+        Jw = np.zeros(max(n - 1, 1))
+        if m > 1:
+            E[:m - 1] = L2 / np.maximum(ds_mm[1:m], 1e-3)
+            Jw[:m - 1] = self.w.joint_step
+        Jw[m - 1:] = self.w.joint_step * (n > m)     # the copies follow the last real point
+        p = np.concatenate([p_target[rep].ravel(), z_ref[rep].ravel(), E, Jw, down])
+        lbg = np.concatenate([np.zeros(3 * n), np.full(n, cos_tilt)])
+        ubg = np.concatenate([np.zeros(3 * n), np.full(n, np.inf)])
+        r = s(x0=q0c.ravel(), p=p, lbx=lbx.ravel(), ubx=ubx.ravel(), lbg=lbg, ubg=ubg)
+        ok = bool(s.stats().get("success", False))
+        return np.asarray(r["x"]).reshape(n, 6)[:m], ok
+
+
+@dataclass
+class RepairCounts:
+    points_tried: int = 0       # points inside a window that was solved
+    windows: int = 0            # NLP solves (retries with a larger budget included)
+    windows_fixed: int = 0
+    windows_failed: int = 0     # solves that did not give a pose-exact, in-limit result
+    points_fixed: int = 0       # points below the margin before, inside every limit after
+    points_left: int = 0        # points still below a limit after the repair
+
+    def add(self, other: "RepairCounts") -> None:
+        for k in self.__dataclass_fields__:
+            setattr(self, k, getattr(self, k) + getattr(other, k))
+
+
+@dataclass(frozen=True)
+class RepairBudget:
+    below_deg: float = 0.5      # repair where the slack is below this (negative: infeasible)
+    window: int = 200           # points per window at the first try
+    overlap: int = 50
+    pad: int = 10               # points added on both sides of a stretch of bad points
+    max_iter: int = 100
+    grow: int = 2               # retries of a failed window, each 3x longer and 3x the iterations
+
+
+_SOLVERS: dict = {}     # (robot model, TCP in the last joint frame, weights) -> WindowSolver
+
+
+def _solver_for(cell, weights: RefineWeights) -> WindowSolver:
+    from .. import kinematics as kin
+    from ..casadi_kin import fk_function
+    tail = kin.tool0_placement(cell.robot) @ np.asarray(cell.tool.tcp, float)
+    key = (cell.robot.urdf, tail.tobytes(), weights)
+    solver = _SOLVERS.get(key)
+    if solver is None:      # NLPs are built once per window length and kept for later blocks
+        solver = _SOLVERS[key] = WindowSolver(fk_function(kin.chain(cell.robot), tail), weights)
+    return solver
+
+
+def windows(bad: np.ndarray, group: np.ndarray, window: int, overlap: int,
+            pad: int) -> list[tuple[int, int]]:
+    """Windows (start, stop) covering the bad points (+pad) inside their group, overlapping."""
+    n = len(bad)
+    if not bad.any():
+        return []
+    idx = np.flatnonzero(bad)
+    lo = np.maximum(idx - pad, 0)
+    hi = np.minimum(idx + pad + 1, n)
+    d = np.zeros(n + 1, int)
+    np.add.at(d, lo, 1)
+    np.add.at(d, hi, -1)
+    mark = np.cumsum(d[:-1]) > 0
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], mark.astype(int), [0]))))
+    segs = []
+    for a, b in zip(edges[::2], edges[1::2]):
+        gb = np.flatnonzero(group[a + 1:b] != group[a:b - 1]) + a + 1
+        cuts = [a, *gb.tolist(), b]
+        for s0, s1 in zip(cuts[:-1], cuts[1:]):
+            if s1 - s0 >= 1:
+                segs.append((s0, s1))
+    out = []
+    for a, b in segs:
+        s = a
+        while True:
+            e = min(b, s + window)
+            out.append((s, e))
+            if e >= b:
+                break
+            s = e - overlap
+    return out
+
+
+def warm_start(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis: np.ndarray,
+               group: np.ndarray, branch: np.ndarray) -> np.ndarray:
+    """Finite joints everywhere a run has something to start from: NaN points take their run's
+    reachable neighbours (interpolated); runs with no joints at all take, point by point, the
+    best solution of a spin sweep on their branch (any limit violated), unwrapped along the run."""
+    from .. import kinematics as kin
+    from .joints import fill_from_neighbours
+    from .spin import score_deg, flange_targets, unwrap_groups
+    from .axis import tool_rotation
+    q = fill_from_neighbours(q, group)
+    empty = ~np.isfinite(q).all(axis=1)
+    if empty.any():
+        idx = np.flatnonzero(empty)
+        spins = np.linspace(-np.pi, np.pi, 36, endpoint=False)
+        R = tool_rotation(axis[idx], np.broadcast_to(spins, (idx.size, spins.size)))
+        T = flange_targets(cell, np.broadcast_to(xyz_m[idx, None, :], (idx.size, spins.size, 3)), R)
+        qa = kin.ik(cell.robot, T.reshape(-1, 4, 4)).reshape(idx.size, spins.size, -1, 6)
+        qb = np.take_along_axis(qa, branch[idx][:, None, None, None], axis=2)[:, :, 0, :]
+        sc = score_deg(qb, lim)                                           # (F, K)
+        k = np.argmax(np.where(np.isfinite(sc), sc, -1e9), axis=1)
+        pick = qb[np.arange(idx.size), k]
+        q[idx] = pick
+        q[idx] = unwrap_groups(q[idx], group[idx])
+    return q
+
+
+def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
+           group: np.ndarray, ds: np.ndarray, branch: np.ndarray, max_tilt_deg: float,
+           budget: RepairBudget = RepairBudget(),
+           weights: RefineWeights = RefineWeights()) -> tuple[np.ndarray, np.ndarray, RepairCounts]:
+    """Joints with every point below the margin re-solved where IPOPT finds a pose-exact,
+    in-limit solution. Returns (q, repaired mask, counts); points that stay infeasible keep
+    their (possibly NaN) fast-path joints, so the search can try another strategy on them."""
+    from .. import kinematics as kin
+    from .joints import slack_deg
+    counts = RepairCounts()
+    sl = slack_deg(q, lim)
+    bad = sl < budget.below_deg
+    repaired = np.zeros(len(q), bool)
+    if not bad.any():
+        return q, repaired, counts
+    infeasible_before = sl < 0
+    robot = cell.robot
+    wobj = np.asarray(cell.wobj, float)
+    tail_tcp = np.asarray(cell.tool.tcp, float)
+    solver = _solver_for(cell, weights)
+    p_base = xyz_m @ wobj[:3, :3].T + wobj[:3, 3]
+    z_base = axis_ref @ wobj[:3, :3].T
+    down = -wobj[:3, 2]
+    cos_t = float(np.cos(np.radians(max_tilt_deg)))
+    start = warm_start(cell, lim, q, xyz_m, axis_ref, group, branch)
+    q = q.copy()
+    starts = np.flatnonzero(np.concatenate(([True], group[1:] != group[:-1])))
+    g_start = starts[np.searchsorted(starts, np.arange(len(q)), side="right") - 1]
+    ends = np.concatenate((starts[1:], [len(q)]))
+    g_end = ends[np.searchsorted(starts, np.arange(len(q)), side="right") - 1]
+    todo = [(a, b, 0) for a, b in windows(bad, group, budget.window, budget.overlap, budget.pad)]
+    tried = np.zeros(len(q), bool)
+    while todo:
+        a, b, level = todo.pop(0)
+        qa = np.where(np.isfinite(q[a:b]).all(axis=1)[:, None] & (sl[a:b] >= 0)[:, None],
+                      q[a:b], start[a:b])
+        if not np.isfinite(qa).all():
+            counts.windows_failed += 1
+            continue
+        lower, upper = lim.lower.copy(), lim.upper.copy()
+        if np.median(qa[:, 4]) >= 0:        # keep the branch's wrist side
+            lower[4] = max(lower[4], lim.wrist_rad)
+        else:
+            upper[4] = min(upper[4], -lim.wrist_rad)
+        # pin a window end to its joints where it joins a feasible neighbour, so windows meet
+        # without a kink; tiny windows stay free (pinning would over-constrain them)
+        big = b - a >= 3
+        pin_first = big and a > g_start[a] and sl[a] >= 0
+        pin_last = big and b < g_end[a] and sl[b - 1] >= 0
+        lower, upper = lower + 1e-7, upper - 1e-7      # land inside, not on, the bounds
+        if np.any(lower > upper):       # the margins leave a joint no range at all
+            counts.windows_failed += 1
+            continue
+        ds_w = ds[a:b].copy()
+        ds_w[0] = 0.0
+        tried[a:b] = True
+        counts.windows += 1
+        qn, ok = solver.solve(qa, p_base[a:b], z_base[a:b], ds_w, down, cos_t + 1e-12,
+                              lower, upper, pin_first, pin_last,
+                              max_iter=budget.max_iter * 3 ** level)
+        new_sl = slack_deg(qn, lim)
+        Tn = kin.fk(robot, qn) @ tail_tcp
+        pos_err = np.linalg.norm(Tn[:, :3, 3] - p_base[a:b], axis=1).max()
+        tilt_ok = np.all(Tn[:, :3, 2] @ down >= cos_t - 1e-9)
+        # accept a pose-exact result inside the tilt cone where no margin got worse than before
+        if ok and pos_err < 1e-6 and tilt_ok and np.all(new_sl >= np.minimum(sl[a:b], 0.0)):
+            q[a:b] = qn
+            sl[a:b] = new_sl
+            repaired[a:b] = True
+            counts.windows_fixed += 1
+            continue
+        counts.windows_failed += 1
+        if level < budget.grow:
+            # a larger window gives the solver room to bend the motion over a longer stretch
+            extra = max(b - a, budget.window // 2)
+            a2, b2 = max(g_start[a], a - extra), min(g_end[a], b + extra)
+            if b2 - a2 > SIZES[-1]:
+                mid = (a + b) // 2
+                a2, b2 = max(g_start[a], mid - SIZES[-1] // 2), min(g_end[a], mid + SIZES[-1] // 2)
+            todo.insert(0, (a2, b2, level + 1))
+    counts.points_tried = int(tried.sum())
+    counts.points_fixed = int((infeasible_before & (sl >= 0)).sum())
+    counts.points_left = int((sl < 0).sum())
+    return q, repaired, counts

@@ -5,6 +5,7 @@ Exit codes (DESIGN.md): 0 ok, 2 bad input or options, 3 infeasible plan.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 import traceback
@@ -442,14 +443,47 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for add in _COMMANDS:
         add(sub)
+    # the common flags work after the command too (`nps plan x.gcode -q`); SUPPRESS keeps the
+    # value given before the command when the command's parser does not see the flag
+    for sp in sub.choices.values():
+        sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                        help="no progress or info messages")
+        sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show tracebacks")
     return p
+
+
+_NEGATIVE = re.compile(r"^-\.?\d")
+
+
+def _join_negative_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """`--place -1200,0` as `--place=-1200,0`: argparse takes a value that starts with '-' and is
+    not a plain number (a comma list) for an option, and the option then misses its value."""
+    takes_value = set()
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    for sp in [parser] + [c for a in subs for c in a.choices.values()]:
+        for a in sp._actions:
+            if a.option_strings and a.nargs != 0:
+                takes_value.update(o for o in a.option_strings if o.startswith("--"))
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in takes_value and i + 1 < len(argv) and _NEGATIVE.match(argv[i + 1]):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     try:
-        args = build_parser().parse_args(argv)
+        parser = build_parser()
+        args = parser.parse_args(_join_negative_values(parser, argv))
         if not getattr(args, "func", None):
             build_parser().print_help(sys.stderr)
             return EXIT_INPUT

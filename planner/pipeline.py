@@ -64,6 +64,9 @@ class PlanOptions:
                 raise InputError(f"{flag} must be a positive number, not {getattr(self, name)}")
         if self.speed_mm_s is not None and not 0 < self.speed_mm_s < np.inf:
             raise InputError(f"--speed must be a positive number, not {self.speed_mm_s}")
+        if self.speed_mm_s is not None and self.speed_scale != 1.0:
+            raise InputError("--speed sets one speed for all extrusion and --speed-scale scales "
+                             "the G-code's feeds: give one of them, not both")
         if self.vel_scale is not None and not 0 < self.vel_scale <= 1:
             raise InputError("--vel-scale must be in (0, 1]")
         if self.corner_speed not in CORNER_SPEEDS:

@@ -54,7 +54,10 @@ def binding_code(q: np.ndarray, lim: Limits, equivalents: bool) -> np.ndarray:
     js = joint_slack(q, lim) if equivalents else np.minimum(q - lim.lower, lim.upper - q)
     s = np.concatenate([js, (np.abs(q[:, 4]) - lim.wrist_rad)[:, None]], axis=1)
     j = np.argmin(s, axis=1)
-    return np.where(j == 6, REACH_WRIST, joint_limit_code(np.minimum(j, 5))).astype(np.int8)
+    # |q5| held away from zero pushes J5 against its own limit: where both fail about equally,
+    # the wrist margin is what binds
+    wrist = (j == 6) | ((s[:, 6] < 0) & (s[:, 6] <= s.min(axis=1) + np.radians(1.0)))
+    return np.where(wrist, REACH_WRIST, joint_limit_code(np.minimum(j, 5))).astype(np.int8)
 
 
 def classify(cell, lim: Limits, xyz_m: np.ndarray, q: np.ndarray, axis: np.ndarray,

@@ -114,12 +114,93 @@ def parts(with_data: bool):
             yield rel, (tp, estimate_normals(tp))
 
 
+def _example(size_mm: float = 40.0):
+    """The bundled kind of part (`nps example`, a sphere on a square), read and normals estimated."""
+    import tempfile
+    from planner.gcode import read_gcode
+    from planner.normals import estimate_normals
+    from planner.synth import write_example
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "dome.gcode"
+        write_example(path, size_mm=size_mm)
+        tp = read_gcode(str(path))
+    return tp, estimate_normals(tp)
+
+
+def _ring(cell):
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_orient_search import _ring_around_base
+    return _ring_around_base(cell)
+
+
+def hard_cases(with_data: bool):
+    """(label, part, cell name, robot, tool, orient options): cells at the edge of what plans."""
+    from planner.cell import load_cell
+    dome = _example()
+    yield ("example dome, default cell at x 500 mm", dome, None, None, None,
+           dict(place="500,0"))
+    yield ("example dome, IRB 1200 at x -1225 mm, tilt 10", dome, None, "irb1200", None,
+           dict(place="-1225,0", max_tilt_deg=10.0))
+    yield ("example dome, IRB 1200 at x -1300 mm", dome, None, "irb1200", None,
+           dict(place="-1300,0"))
+    yield ("ring around the base (J1 must turn 360 deg)", _ring(load_cell(None)), None, None,
+           None, dict(place="gcode"))
+    yield ("wing (analytic), straight nozzle", orient_parts.wing(), "irb4600_straight", None,
+           None, dict())
+    f = DATA / "fork-nonplanar" / "wing.gcode"
+    if with_data and f.is_file():
+        from planner.gcode import read_gcode
+        from planner.normals import estimate_normals
+        tp = read_gcode(str(f))
+        yield ("fork wing, straight nozzle", (tp, estimate_normals(tp)), "irb4600_straight",
+               None, None, dict())
+
+
+def _reconfigurations(traj) -> int:
+    """Travels between runs whose joints differ by a branch or by more than 90 deg on a joint
+    (the travel must reconfigure in joint space), splits included."""
+    run = traj.run
+    ends = np.flatnonzero(np.r_[run[1:] != run[:-1], True] & (run >= 0))
+    starts = np.flatnonzero(np.r_[True, run[1:] != run[:-1]] & (run >= 0)) - 1
+    if len(ends) < 2:
+        return 0
+    a, b = ends[:-1], np.maximum(starts[1:], 0)
+    jump = np.degrees(np.abs(traj.q_rad[b] - traj.q_rad[a])).max(axis=1) > 90.0
+    return int(((traj.branch[a] != traj.branch[b]) | jump).sum())
+
+
+def hard_table(with_data: bool) -> None:
+    from planner.cell import load_cell
+    print("| case | method | exit | reachable % | points repaired | run splits | reconfig. "
+          "travels | min joint margin deg | min abs q5 deg | dev mean / p95 / max deg | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for label, (tp, nr), cname, robot, tool, kw in hard_cases(with_data):
+        cell = load_cell(cname, robot=robot, tool=tool)
+        for method in ("clip", "seed", "optimize"):
+            t0 = time.perf_counter()
+            traj, rep = plan_orientation(tp, nr, cell, OrientOptions(method=method, **kw))
+            dt = time.perf_counter() - t0
+            ok = traj.unreachable == 0
+            jm = min(rep.joint_margin_min_deg) if np.isfinite(rep.joint_margin_min_deg).all() \
+                else float("nan")
+            print(f"| {label} | {method} | {0 if rep.unreachable_count == 0 else 3} | "
+                  f"{100 * ok.mean():.1f} | {rep.repair_points_fixed} | {rep.run_splits} | "
+                  f"{_reconfigurations(traj)} | {jm:.1f} | {rep.q5_min_abs_deg:.1f} | "
+                  f"{rep.deviation_mean_deg:.2f} / {rep.deviation_p95_deg:.2f} / "
+                  f"{rep.deviation_max_deg:.1f} | {dt:.1f} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cell", default=None)
     ap.add_argument("--tool", default=None, help="replace the cell's tool (e.g. nozzle_straight)")
     ap.add_argument("--no-data", action="store_true")
+    ap.add_argument("--hard", action="store_true",
+                    help="the hard cells (edge of reach, small robot, straight nozzle) instead")
     args = ap.parse_args()
+    if args.hard:
+        hard_table(not args.no_data)
+        return
     from planner.cell import load_cell, load_tool
     cell = load_cell(args.cell)
     if args.tool:

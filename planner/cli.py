@@ -342,6 +342,9 @@ def _add_plan(sub) -> None:
                         "(path: the polyline speed then exceeds the feed inside corner zones)")
     t.add_argument("--tcp-acc", type=float, default=2000.0, metavar="MM_S2",
                    help="TCP acceleration along the path (default 2000)")
+    t.add_argument("--timing-solver", choices=("reachability", "toppra"), default="reachability",
+                   help="TOPP-RA on the runs: the vectorised reachability pass (default) or "
+                        "toppra's own solver (reference, slower on long paths)")
     t.add_argument("--lift", type=float, default=2.0, metavar="MM",
                    help="travel clearance above the printed part nearby (default 2)")
     r = p.add_argument_group("output")
@@ -370,7 +373,7 @@ def _run_plan(args, console: Console) -> int:
         normals=_normal_options(args), cell=args.cell, robot=args.robot, tool=args.tool,
         speed_mm_s=args.speed, speed_scale=args.speed_scale, vel_scale=args.vel_scale,
         tcp_acc_mm_s2=args.tcp_acc, acc_scale=args.acc_scale, corner_speed=args.corner_speed,
-        lift_mm=args.lift, max_lines=args.max_lines,
+        lift_mm=args.lift, max_lines=args.max_lines, timing_solver=args.timing_solver,
         extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops)
     gcode = Path(args.gcode)
     outdir = Path(args.output) if args.output else gcode.with_name(gcode.stem + "_nps")

@@ -29,6 +29,7 @@ ProgressFactory = Optional[Callable[[str], Progress]]
 
 EXTRUDERS = ("ao", "triggspeed", "do", "none")
 CORNER_SPEEDS = ("polyline", "path")
+TIMING_SOLVERS = ("reachability", "toppra")
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,9 @@ class PlanOptions:
     # feed inside corner zones)
     corner_speed: str = "polyline"
     lift_mm: float = 2.0                # travel clearance above the printed part nearby
+    # TOPP-RA on the runs: the vectorised reachability pass, or toppra's own solver (the
+    # reference implementation: the same constraints, much slower on long paths)
+    timing_solver: str = "reachability"
     max_lines: int = 20000              # RAPID lines per module before splitting
     extruder: str = "ao"                # ao | triggspeed | do | none
     rapid: bool = True                  # write the RAPID program (feasible plans only)
@@ -69,6 +73,8 @@ class PlanOptions:
                              "the G-code's feeds: give one of them, not both")
         if self.vel_scale is not None and not 0 < self.vel_scale <= 1:
             raise InputError("--vel-scale must be in (0, 1]")
+        if self.timing_solver not in TIMING_SOLVERS:
+            raise InputError(f"--timing-solver must be one of {', '.join(TIMING_SOLVERS)}")
         if self.corner_speed not in CORNER_SPEEDS:
             raise InputError(f"--corner-speed must be one of {', '.join(CORNER_SPEEDS)}")
         if self.max_lines < 100:
@@ -174,7 +180,8 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
         t = time.perf_counter()
         limits, travel = timing_setup(cell, opts)
         try:
-            traj, timing = time_trajectory(traj, limits, travel, progress=bar("timing"))
+            traj, timing = time_trajectory(traj, limits, travel, solver=opts.timing_solver,
+                                           progress=bar("timing"))
         except InfeasiblePlan as e:
             # the path is reachable but a move between runs is not: same outcome as unreachable
             # points (exit 3, report, no RAPID), with the reason in the report

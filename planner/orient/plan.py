@@ -37,6 +37,7 @@ class Strategy:
     margin_boost_deg: float = 0.0         # branch and spin chosen as if margins were this larger
     exclude: np.ndarray | None = None     # (R, 8) bool: branches each run must not take
     repair: bool = True
+    repair_grow: int = 2                  # retries of a failed repair window (larger budget)
 
 
 @dataclass
@@ -99,7 +100,7 @@ def attempt(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.nd
     counts = RepairCounts()
     if strategy.repair and opts.refine and opts.method == "optimize":
         budget = RepairBudget(below_deg=opts.refine_below_deg, window=opts.window,
-                              overlap=opts.overlap)
+                              overlap=opts.overlap, grow=strategy.repair_grow)
         weights = RefineWeights(axis_smooth_mm=max(3.0 * opts.smooth_mm, 0.5))
         q, refined, counts = repair(cell, lim, q, xyz_m, axis, group, ds, branch,
                                     opts.max_tilt_deg, budget, weights)

@@ -47,15 +47,18 @@ class WindowSolver:
         key = (n, max_iter)
         if key in self._cache:
             return self._cache[key]
-        Q = ca.SX.sym("q", 6, n)
-        P = ca.SX.sym("p", 3, n)          # target TCP positions (base frame)
-        Z = ca.SX.sym("z", 3, n)          # reference tool axes (base frame)
-        E = ca.SX.sym("e", max(n - 1, 1))  # per-step axis smoothness weight L^2 / ds
-        J = ca.SX.sym("j", max(n - 1, 1))  # per-step joint-step weight
-        D = ca.SX.sym("d", 3)             # -wobj z in the base frame
-        pos, rot = self.fk.map(n)(Q)
-        # map stacks the 3x3 outputs horizontally: the tool z column of point i is column 3i+2
-        z = rot[:, [3 * i + 2 for i in range(n)]]
+        # MX with a mapped FK keeps the expression graph (and its derivatives) one FK long
+        # whatever the window length: an SX graph of n FK copies takes seconds per 100 points
+        # to build and differentiate
+        Q = ca.MX.sym("q", 6, n)
+        P = ca.MX.sym("p", 3, n)          # target TCP positions (base frame)
+        Z = ca.MX.sym("z", 3, n)          # reference tool axes (base frame)
+        E = ca.MX.sym("e", max(n - 1, 1))  # per-step axis smoothness weight L^2 / ds
+        J = ca.MX.sym("j", max(n - 1, 1))  # per-step joint-step weight
+        D = ca.MX.sym("d", 3)             # -wobj z in the base frame
+        qs = ca.SX.sym("q1", 6)
+        ps, Rs = self.fk(qs)
+        pos, z = ca.Function("fkz", [qs], [ps, Rs[:, 2]]).map(n)(Q)
         f = self.w.axis * ca.sumsqr(z - Z)
         if n > 1:
             dz = z[:, 1:] - z[:, :-1]
@@ -128,7 +131,7 @@ class RepairBudget:
     overlap: int = 50
     pad: int = 10               # points added on both sides of a stretch of bad points
     max_iter: int = 100
-    grow: int = 2               # retries of a failed window, each 3x longer and 3x the iterations
+    grow: int = 2               # retries of a failed window, each longer with 5x the iterations
 
 
 _SOLVERS: dict = {}     # (robot model, TCP in the last joint frame, weights) -> WindowSolver
@@ -263,7 +266,7 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
         counts.windows += 1
         qn, ok = solver.solve(qa, p_base[a:b], z_base[a:b], ds_w, down, cos_t + 1e-12,
                               lower, upper, pin_first, pin_last,
-                              max_iter=budget.max_iter * 3 ** level)
+                              max_iter=budget.max_iter * 5 ** level)
         new_sl = slack_deg(qn, lim)
         Tn = kin.fk(robot, qn) @ tail_tcp
         pos_err = np.linalg.norm(Tn[:, :3, 3] - p_base[a:b], axis=1).max()

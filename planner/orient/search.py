@@ -115,10 +115,27 @@ def _try(cell, opts, lim, xyz_mm, n, group, plan, found, tried, strat, fail, rep
             sub = group[idx]
             ex = ex[keep]
         strat = Strategy(strat.name, exclude=ex)
-    strat = Strategy(strat.name, strat.method, strat.axis_tilt_deg, strat.margin_boost_deg,
-                     strat.exclude, repair=repair)
-    out = attempt(cell, opts, lim, xyz_mm[idx], n[idx], sub, strat)
-    plan.counts.add(out.counts)
+    # the strategy's own poses first; the repair (one try per window: the fast path's repair
+    # already grew its budgets on these runs) only on the runs where they start with fewer
+    # infeasible points than the best plan so far: a run whose failure every strategy shares
+    # (a joint that cannot sweep its range, which only a split cures) costs no NLPs here
+    plain = Strategy(strat.name, strat.method, strat.axis_tilt_deg, strat.margin_boost_deg,
+                     strat.exclude, repair=False)
+    out = attempt(cell, opts, lim, xyz_mm[idx], n[idx], sub, plain)
+    if repair:
+        st, ln = group_bounds(sub)
+        bad_new = np.add.reduceat((out.slack < 0).astype(np.int64), st)
+        bad_old = np.add.reduceat((plan.slack[idx] < 0).astype(np.int64), st)
+        better = np.repeat((bad_new > 0) & (bad_new < bad_old), ln)
+        if better.any():
+            rows = np.flatnonzero(better)
+            ex = None if strat.exclude is None else strat.exclude[
+                np.flatnonzero((bad_new > 0) & (bad_new < bad_old))]
+            fixed = attempt(cell, opts, lim, xyz_mm[idx[rows]], n[idx[rows]], sub[rows],
+                            Strategy(strat.name, strat.method, strat.axis_tilt_deg,
+                                     strat.margin_boost_deg, ex, repair=True, repair_grow=0))
+            plan.counts.add(fixed.counts)
+            out.put(rows, fixed)
     if strat.exclude is not None:
         st = group_bounds(sub)[0]
         for g, b in zip(sub[st], out.branch[st]):
@@ -165,6 +182,7 @@ def _split_run(cell, opts, lim, xyz_mm, n, plan, found, a, b, first_dup, depth) 
     """Plan points a..b-1 as one run, or split it and plan the parts (True when feasible)."""
     m = b - a
     cands = []
+    best_bad = m + 1
     for strat in _short_ladder(opts):
         if strat.name == "next branch":
             tried = [int(c.branch[0]) for c in cands]
@@ -173,8 +191,17 @@ def _split_run(cell, opts, lim, xyz_mm, n, plan, found, a, b, first_dup, depth) 
             ex = np.zeros((1, 8), bool)
             ex[0, tried] = True
             strat = Strategy(strat.name, exclude=ex)
-        out = attempt(cell, opts, lim, xyz_mm[a:b], n[a:b], np.zeros(m, np.int64), strat)
-        plan.counts.add(out.counts)
+        plain = Strategy(strat.name, strat.method, strat.axis_tilt_deg, strat.margin_boost_deg,
+                         strat.exclude, repair=False)
+        one = np.zeros(m, np.int64)
+        out = attempt(cell, opts, lim, xyz_mm[a:b], n[a:b], one, plain)
+        nbad = int((out.slack < 0).sum())
+        if 0 < nbad < best_bad:       # as in the ladder: repair what starts better
+            out = attempt(cell, opts, lim, xyz_mm[a:b], n[a:b], one,
+                          Strategy(strat.name, strat.method, strat.axis_tilt_deg,
+                                   strat.margin_boost_deg, strat.exclude, repair_grow=0))
+            plan.counts.add(out.counts)
+        best_bad = min(best_bad, int((out.slack < 0).sum()))
         ok = out.slack >= 0
         if ok.all():
             _write(plan, found, a, b, out, first_dup)

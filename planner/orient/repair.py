@@ -131,7 +131,7 @@ class RepairBudget:
     overlap: int = 50
     pad: int = 10               # points added on both sides of a stretch of bad points
     max_iter: int = 100
-    grow: int = 2               # retries of a failed window, each longer with 5x the iterations
+    grow: int = 2               # retries of a failed window, each longer with 3x the iterations
 
 
 _SOLVERS: dict = {}     # (robot model, TCP in the last joint frame, weights) -> WindowSolver
@@ -266,7 +266,7 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
         counts.windows += 1
         qn, ok = solver.solve(qa, p_base[a:b], z_base[a:b], ds_w, down, cos_t + 1e-12,
                               lower, upper, pin_first, pin_last,
-                              max_iter=budget.max_iter * 5 ** level)
+                              max_iter=budget.max_iter * 3 ** level)
         new_sl = slack_deg(qn, lim)
         Tn = kin.fk(robot, qn) @ tail_tcp
         pos_err = np.linalg.norm(Tn[:, :3, 3] - p_base[a:b], axis=1).max()

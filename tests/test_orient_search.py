@@ -1,0 +1,258 @@
+"""The orientation search: the repair rescues NaN starts, large violations and failed windows;
+runs that cannot be planned in one piece are split; the reasons name the constraint that fails;
+a plan found with stricter settings is never lost with looser ones."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import orient_parts  # noqa: E402
+
+from planner import kinematics as kin  # noqa: E402
+from planner.cell import load_cell  # noqa: E402
+from planner.orient import OrientOptions, place, plan_orientation  # noqa: E402
+from planner.orient.joints import slack_deg  # noqa: E402
+from planner.orient.plan import Strategy, attempt  # noqa: E402
+from planner.orient.repair import RepairBudget, repair  # noqa: E402
+from planner.orient.runs import arc_steps_mm, groups_of  # noqa: E402
+from planner.orient.spin import Limits  # noqa: E402
+from planner.toolpath import Toolpath, runs_from_extrude  # noqa: E402
+
+from types import SimpleNamespace  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def cell():
+    return load_cell(None)
+
+
+@pytest.fixture(scope="module")
+def saddle_plan(cell):
+    """A feasible fast-path plan of one saddle layer, with what the repair needs."""
+    tp, nr = orient_parts.saddle(layers=1)
+    opts = OrientOptions()
+    rows = np.asarray(nr.rows)
+    xyz_mm = tp.xyz_mm[rows] + place(tp, opts.place)
+    group = groups_of(tp, rows)
+    lim = Limits.of(cell.robot, opts.joint_margin_deg, opts.wrist_margin_deg)
+    out = attempt(cell, opts, lim, xyz_mm, np.asarray(nr.normal), group, Strategy())
+    assert (out.slack >= 0).all()
+    return SimpleNamespace(xyz_mm=xyz_mm, group=group, lim=lim, plan=out, opts=opts)
+
+
+def _pose_error_mm(cell, q, xyz_mm):
+    T = np.linalg.inv(cell.wobj) @ kin.fk(cell.robot, q) @ cell.tool.tcp
+    return np.linalg.norm(T[:, :3, 3] * 1e3 - xyz_mm, axis=1)
+
+
+def _repair(cell, s, q, budget=RepairBudget()):
+    ds = arc_steps_mm(s.xyz_mm, s.group)
+    return repair(cell, s.lim, q, s.xyz_mm * 1e-3, s.plan.R[:, :, 2], s.group, ds,
+                  s.plan.branch, s.opts.max_tilt_deg, budget)
+
+
+def _run_rows(group, k=3):
+    """Rows of the k-th run (long enough to hold a stretch)."""
+    ids, counts = np.unique(group, return_counts=True)
+    g = ids[np.argsort(-counts)][k]
+    return np.flatnonzero(group == g)
+
+
+def test_repair_starts_from_nan(cell, saddle_plan):
+    s = saddle_plan
+    rows = _run_rows(s.group)
+    q = s.plan.q.copy()
+    hole = rows[20:60]
+    q[hole] = np.nan                                  # the fast path found no joints here
+    qn, repaired, counts = _repair(cell, s, q)
+    assert np.isfinite(qn).all()
+    assert (slack_deg(qn, s.lim) >= 0).all()
+    assert _pose_error_mm(cell, qn[hole], s.xyz_mm[hole]).max() < 1e-3
+    assert counts.points_fixed == hole.size and counts.points_left == 0
+    assert repaired[hole].all()
+
+
+def test_repair_fixes_violations_far_beyond_a_limit(cell, saddle_plan):
+    s = saddle_plan
+    rows = _run_rows(s.group, k=5)
+    q = s.plan.q.copy()
+    bad = rows[10:40]
+    # J4 and J6 two turns out (the same pose, hundreds of degrees past their limits: the old
+    # repair skipped anything more than 15 deg beyond a limit)
+    q[bad, 3] += np.radians(720.0)
+    q[bad, 5] -= np.radians(720.0)
+    assert slack_deg(q[bad], s.lim).max() < -15
+    qn, _, counts = _repair(cell, s, q)
+    assert (slack_deg(qn, s.lim) >= 0).all()
+    assert _pose_error_mm(cell, qn[bad], s.xyz_mm[bad]).max() < 1e-3
+    assert counts.points_fixed == bad.size
+
+
+def test_repair_budget_grows_on_failure(cell, saddle_plan):
+    s = saddle_plan
+    rows = _run_rows(s.group, k=2)
+    q = s.plan.q.copy()
+    bad = rows[30:90]
+    q[bad] = np.nan
+    # two iterations cannot converge from an interpolated start: the first window fails and
+    # is tried again larger with 3x and 9x the iterations
+    qn, _, counts = _repair(cell, s, q, RepairBudget(max_iter=8))
+    assert counts.windows_failed >= 1 and counts.windows_fixed >= 1
+    assert (slack_deg(qn, s.lim) >= 0).all()
+    _, _, none = _repair(cell, s, q, RepairBudget(max_iter=8, grow=0))
+    assert none.points_left == bad.size            # without growing it would give up
+
+
+def _ring_around_base(cell, radius_mm=1000.0, z_mm=300.0, step_mm=5.0):
+    """One flat closed run circling the robot's base: every point is reachable alone, but J1
+    cannot turn a full circle within its limits in one continuous motion."""
+    base_in_wobj = np.linalg.inv(cell.wobj)[:3, 3] * 1e3
+    th = np.arange(0.0, 2 * np.pi, step_mm / radius_mm)
+    pts = np.stack([base_in_wobj[0] + radius_mm * np.cos(th),
+                    base_in_wobj[1] + radius_mm * np.sin(th), np.full(th.size, z_mm)], 1)
+    xyz = np.vstack([[pts[0] + [0, 0, 50]], pts])
+    ext = np.ones(len(xyz), bool)
+    ext[:2] = False
+    n = len(xyz)
+    seg = np.r_[0, np.linalg.norm(np.diff(xyz, axis=0), axis=1)]
+    tp = Toolpath(xyz_mm=xyz, e_mm=np.where(ext, 0.03 * seg, 0.0),
+                  feed_mm_s=np.where(ext, 30.0, 150.0), layer=np.zeros(n, np.int32),
+                  role=np.where(ext, 4, 1).astype(np.int16), extrude=ext,
+                  run=runs_from_extrude(ext), line=np.arange(1, n + 1, dtype=np.int64))
+    rows = tp.extrusion_points()
+    return tp, SimpleNamespace(rows=rows, normal=np.tile([0.0, 0.0, 1.0], (len(rows), 1)))
+
+
+def test_a_run_that_needs_a_split_is_split(cell):
+    tp, nr = _ring_around_base(cell)
+    # no repair here: no change of orientation shortens J1's sweep around the base, and IPOPT
+    # would only spend its iterations proving that (the split is what is tested)
+    fast = dict(place="gcode", refine=False)
+    traj, rep = plan_orientation(tp, nr, cell, OrientOptions(max_splits=0, **fast))
+    assert rep.unreachable_count > 0
+    assert all(u["alone_reachable"] for u in rep.unreachable)
+    assert {u["reason"] for u in rep.unreachable} == {"joint limit J1"}
+    traj, rep = plan_orientation(tp, nr, cell, OrientOptions(**fast))
+    assert rep.unreachable_count == 0
+    assert rep.run_splits >= 1 and len(rep.splits) == rep.run_splits
+    assert len(traj) == len(nr.rows) + rep.run_splits
+    dup = np.flatnonzero(np.r_[False, traj.source_row[1:] == traj.source_row[:-1]])
+    assert dup.size == rep.run_splits
+    assert not traj.extrude[dup].any()                        # the robot stops, extruder off
+    assert (traj.run[dup + 1] != traj.run[dup - 1]).all()     # the rest is a run of its own
+    lim = Limits.of(cell.robot, 5.0, 10.0)
+    assert (slack_deg(traj.q_rad, lim) >= 0).all()
+    # each part is one continuous motion (no flip, no branch change inside it): the largest
+    # joint step along the 5 mm steps of the ring is a spin change, far from a wrist flip
+    same = np.r_[False, traj.run[1:] == traj.run[:-1]] & traj.extrude
+    step = np.abs(np.diff(traj.q_rad, axis=0)).max(axis=1)
+    assert np.degrees(step[same[1:]]).max() < 30.0
+    assert (traj.branch[1:] == traj.branch[:-1])[same[1:]].all()
+
+
+def test_reasons_name_the_joint_that_fails():
+    # the IRB 1200 near its base: the fast path alone sweeps J4 through its limits along two
+    # runs (the old report called these points "wrist singularity")
+    from planner.gcode import read_gcode
+    from planner.normals import estimate_normals
+    from planner.synth import write_example
+    cell = load_cell(None, robot="irb1200")
+    path = Path(__file__).resolve().parent / "_tmp_reason_dome.gcode"
+    try:
+        write_example(path, size_mm=20.0)
+        tp = read_gcode(path)
+        nr = estimate_normals(tp)
+    finally:
+        path.unlink(missing_ok=True)
+    opts = OrientOptions(place="-1300,0", refine=False, search=False)
+    traj, rep = plan_orientation(tp, nr, cell, opts)
+    assert rep.unreachable_count > 0
+    assert all(u["alone_reachable"] for u in rep.unreachable)
+    reasons = [u["reason"] for u in rep.unreachable]
+    assert "joint limit J4" in reasons
+    # every reason is true of the executed joints: the named joint is outside its limits with
+    # the margin, a wrist singularity has |J5| under the wrist margin
+    lim = Limits.of(cell.robot, opts.joint_margin_deg, opts.wrist_margin_deg)
+    q = traj.q_rad[[u["index"] for u in rep.unreachable]]
+    for u, qi in zip(rep.unreachable, q):
+        if u["reason"] == "wrist singularity":
+            assert abs(qi[4]) < lim.wrist_rad
+        else:
+            j = int(u["reason"][-1]) - 1
+            assert not lim.lower[j] <= qi[j] <= lim.upper[j]
+    _, rep = plan_orientation(tp, nr, cell, OrientOptions(place="-1300,0"))
+    assert rep.unreachable_count == 0 and rep.repair_points_fixed > 0
+
+
+# ---- monotone feasibility ------------------------------------------------------------------
+
+STRICT = [dict(max_tilt_deg=10.0), dict(method="clip"), dict(method="seed"),
+          dict(joint_margin_deg=10.0), dict(wrist_margin_deg=20.0)]
+LOOSE = [dict(), dict(max_tilt_deg=60.0), dict(joint_margin_deg=2.0), dict(wrist_margin_deg=5.0)]
+
+
+def _holds(traj, rep, opts: OrientOptions, cell) -> None:
+    """Every margin the options ask for holds on every executed point."""
+    assert rep.unreachable_count == 0
+    lim = Limits.of(cell.robot, opts.joint_margin_deg, opts.wrist_margin_deg)
+    assert (slack_deg(traj.q_rad, lim) >= -1e-6).all()
+    assert rep.tilt_max_deg <= opts.max_tilt_deg + 1e-6
+
+
+def _dome_example(size_mm=40.0):
+    from planner.gcode import read_gcode
+    from planner.normals import estimate_normals
+    from planner.synth import write_example
+    path = Path(__file__).resolve().parent / f"_tmp_dome_{size_mm:g}.gcode"
+    try:
+        write_example(path, size_mm=size_mm)
+        tp = read_gcode(path)
+        return tp, estimate_normals(tp)
+    finally:
+        path.unlink(missing_ok=True)
+
+
+@pytest.fixture(scope="module")
+def dome_example():
+    return _dome_example()
+
+
+def test_issue_cases_plan_with_the_looser_setting(cell, dome_example):
+    tp, nr = dome_example
+    # the bundled kind of dome at x 500 mm: it planned at --max-tilt 10 and not at 40
+    strict = OrientOptions(place="500,0", max_tilt_deg=10.0)
+    _holds(*plan_orientation(tp, nr, cell, strict), strict, cell)
+    loose = OrientOptions(place="500,0")
+    _holds(*plan_orientation(tp, nr, cell, loose), loose, cell)
+    # the IRB 1200 near its base: --orient clip planned, the default did not
+    small = load_cell(None, robot="irb1200")
+    clip = OrientOptions(place="-1225,0", max_tilt_deg=10.0, method="clip")
+    _holds(*plan_orientation(tp, nr, small, clip), clip, small)
+    default = OrientOptions(place="-1225,0", max_tilt_deg=10.0)
+    _holds(*plan_orientation(tp, nr, small, default), default, small)
+
+
+CASES = [
+    ("saddle", None, None, "-700,0"),
+    ("wing", None, "irb1200", "-1250,0"),
+    ("dome", "irb4600_straight", None, "300,200"),
+]
+
+
+@pytest.mark.parametrize("part, cell_name, robot, where", CASES)
+def test_monotone_feasibility(part, cell_name, robot, where):
+    tp, nr = getattr(orient_parts, part)(layers=1)
+    c = load_cell(cell_name, robot=robot)
+    strict_ok = []
+    for kw in STRICT:
+        _, rep = plan_orientation(tp, nr, c, OrientOptions(place=where, **kw))
+        strict_ok.append(rep.unreachable_count == 0)
+    if not any(strict_ok):
+        pytest.skip("no stricter setting plans this case")  # the property says nothing then
+    for kw in LOOSE:
+        opts = OrientOptions(place=where, **kw)
+        _holds(*plan_orientation(tp, nr, c, opts), opts, c)

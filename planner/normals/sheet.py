@@ -1,4 +1,5 @@
-"""Surface normals of every extrusion point, layer by layer.
+"""Sheet normals of every extrusion point, layer by layer (the walls stage then replaces them
+where a layer is not a sheet lying on the part: see `planner.normals`).
 
 Planar layers get exactly (0, 0, 1). A non-planar layer is a height field over the bed, so its
 points are meshed by an XY Delaunay triangulation (plus points resampled along long segments, used
@@ -10,8 +11,9 @@ so those points get a local quadric fit of their neighbours instead.
 
 Method "fit" fits a quadric height field over `fit_radius_mm` around every point (KD-tree
 neighbours, weighted least squares, batched solves); it averages z noise away. With the default
-"delaunay" a layer whose measured z roughness exceeds `noise_switch_mm` switches to the fit, with a
-radius chosen from the measured noise and point density (a warning says so).
+"delaunay" a layer whose z noise along its tracks exceeds `noise_switch_mm` (and three times the
+rounding its Z decimals imply) switches to the fit, with a radius chosen from the measured noise
+and point density (a warning says so).
 
 The seed's two corrections are options: `verify` (chords to the nearest x / y neighbours must be
 perpendicular to the normal, else the neighbours' mean normal) and `border_mm` (normals within this
@@ -27,8 +29,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from .progress import Progress
-from .toolpath import Toolpath
+from ..progress import Progress
+from ..toolpath import Toolpath
+from .noise import track_noise_mm, z_quantum_mm
+from .walls import deposition_on_walls, layer_standing, wall_points
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -47,6 +51,7 @@ class NormalOptions:
     planar_tol_mm: float = 0.05       # a layer whose Z spread stays below this is planar
     noise_switch_mm: float = 0.004    # delaunay layers rougher than this use the fit (0 = never)
     noise_slope_rad: float = 0.002    # slope noise (rad) the noise-adapted fit radius aims at
+    walls: bool = True                # walls and spirals: deposition direction from the point beneath
 
 
 @dataclass(frozen=True)
@@ -57,6 +62,7 @@ class Normals:
     planar_layer: np.ndarray    # (n_layers,) bool
     warnings: tuple[str, ...] = field(default_factory=tuple)
     outline: np.ndarray | None = None   # (M,) bool, point sits on an open fan (outline / hole edge)
+    wall: np.ndarray | None = None      # (M,) bool, direction from the point beneath (walls, spirals)
 
 
 # ---- small geometry helpers ------------------------------------------------------------------------
@@ -274,13 +280,16 @@ def _border(xyz: np.ndarray, normal: np.ndarray, outline: np.ndarray, band_mm: f
 class _Notes:
     degenerate: list = field(default_factory=list)
     noisy: list = field(default_factory=list)
+    walls: list = field(default_factory=list)
     outliers: list = field(default_factory=list)
     mesh_failed: list = field(default_factory=list)
 
 
 def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, layer: int,
-                   notes: _Notes) -> tuple[np.ndarray, np.ndarray]:
-    """Normals and open-fan flags of one non-planar layer's points `pts` (+ `extra` estimation points)."""
+                   notes: _Notes, linked: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normals, open-fan flags and standing-up flags (`walls.standing`) of one non-planar layer's
+    points `pts` (+ `extra` estimation points); `linked[i]`: point i is reached from point i-1 by
+    an extrusion move."""
     # one point per XY position over the points and the resampled ones together: retraced lines
     # (ironing, repeated passes) would otherwise stack coincident estimation points, which Qhull
     # drops and which zero the neighbour spacing; at a shared position the real point is kept
@@ -303,16 +312,24 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
         # a lone line (or fewer than 3 points): neighbour fit tilts the normal along the line only
         notes.degenerate.append(layer)
         f = _quadric_fit(cloud, tree, real, max(r, 2 * opts.resample_mm))
-        return f.normal[inv], np.ones(len(pts), dtype=bool)
+        return f.normal[inv], np.ones(len(pts), dtype=bool), np.ones(len(pts), dtype=bool)
+    stands = layer_standing(cloud, tree, real)[inv] if opts.walls else np.zeros(len(pts), dtype=bool)
     use_fit = opts.method == "fit"
     radius = r
-    if not use_fit and opts.noise_switch_mm > 0 and nr >= 30:
-        # roughness of the layer: quadric residual at a spread of sample points (real points only)
+    if not use_fit and opts.noise_switch_mm > 0 and len(pts) >= 30:
+        # z noise: the least of a disc fit's residual (which also holds the surface's own
+        # higher-order shape: short waves) and the residual along the tracks (which also holds
+        # the kinks of z where a track turns), against the switch level and the rounding of the
+        # file's decimals
         rtree = cKDTree(real[:, :2])
         probe = real[np.linspace(0, nr - 1, min(nr, 300)).astype(np.int64)]
         pf = _quadric_fit(real, rtree, probe, max(r, 1.5))
+        along, windows = track_noise_mm(pts, linked)
         noise = float(np.median(pf.rms))
-        if noise > opts.noise_switch_mm:
+        if windows >= 20:
+            noise = min(noise, along)
+        floor = 3.0 * z_quantum_mm(pts[:, 2]) / np.sqrt(12.0)
+        if noise > max(opts.noise_switch_mm, floor):
             use_fit = True
             rho = float(np.median(pf.count)) / (np.pi * max(r, 1.5) ** 2)
             # slope noise of a quadric disc fit ~ 2 sigma / (r^2 sqrt(pi rho)); the cubic fit used
@@ -322,16 +339,16 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
             notes.noisy.append((layer, noise, radius))
     if use_fit:
         f = _quadric_fit(cloud, tree, real, radius, cubic=opts.method != "fit")
-        return f.normal[inv], (f.offset > 0.3)[inv]
+        return f.normal[inv], (f.offset > 0.3)[inv], stands
     mesh = _mesh_normals(cloud, opts)
     if mesh is None:
         notes.mesh_failed.append(layer)
         f = _quadric_fit(cloud, tree, real, r)
-        return f.normal[inv], (f.offset > 0.3)[inv]
+        return f.normal[inv], (f.offset > 0.3)[inv], stands
     normal, open_fan = mesh[0][:nr].copy(), mesh[1][:nr]
     if open_fan.any():
         normal[open_fan] = _quadric_fit(cloud, tree, real[open_fan], r).normal
-    return normal[inv], open_fan[inv]
+    return normal[inv], open_fan[inv], stands
 
 
 def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progress: Progress = None) -> Normals:
@@ -357,6 +374,7 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
     sorder = np.argsort(seg_layer, kind="stable")
     sbounds = np.searchsorted(seg_layer[sorder], np.arange(-1, n_layers + 1))
     notes = _Notes()
+    stands = np.zeros(m, dtype=bool)
     corrected = 0
     done = 0
     jobs = []   # (layer, rows of its points) of the non-planar layers
@@ -389,7 +407,10 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         ss = seg[sorder[sbounds[li + 1]:sbounds[li + 2]]]
         extra = _resample(tp.xyz_mm[ss - 1], tp.xyz_mm[ss], opts.resample_mm)
         own = _Notes()   # per layer, merged in layer order: the warnings stay deterministic
-        n_l, o_l = _layer_normals(p, extra, opts, li, own)
+        r_l = rows[sel]
+        linked = np.zeros(len(sel), dtype=bool)
+        linked[1:] = (r_l[1:] == r_l[:-1] + 1) & tp.extrude[r_l[1:]]
+        n_l, o_l, st_l = _layer_normals(p, extra, opts, li, own, linked)
         c = 0
         if opts.verify:
             n_l, c1 = _verify(p, n_l, opts.verify_dot)
@@ -397,14 +418,15 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         if opts.border_mm > 0:
             n_l, c1 = _border(p, n_l, o_l, opts.border_mm)
             c += c1
-        return n_l, o_l, c, own
+        return n_l, o_l, st_l, c, own
 
     # Qhull and most of numpy release the GIL: layers go two at a time on two cores
     workers = max(1, min(2, os.cpu_count() or 1, len(jobs)))
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        for (li, sel), (n_l, o_l, c, own) in zip(jobs, pool.map(one_layer, jobs)):
+        for (li, sel), (n_l, o_l, st_l, c, own) in zip(jobs, pool.map(one_layer, jobs)):
             normal[sel] = n_l
             outline[sel] = o_l
+            stands[sel] = st_l
             corrected += c
             for name in ("degenerate", "noisy", "outliers", "mesh_failed"):
                 getattr(notes, name).extend(getattr(own, name))
@@ -412,7 +434,27 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
             if progress:
                 progress(done, m)
     notes.outliers.sort()
+    wall = np.zeros(m, dtype=bool)
+    walls_lonely = 0
+    if opts.walls and jobs:
+        nonplanar_pt = np.zeros(m, dtype=bool)
+        for _, sel in jobs:
+            nonplanar_pt[sel] = True
+        wall = wall_points(lay, nonplanar_pt, normal, stands, n_layers)
+        if wall.any():
+            d_wall, defined, lonely = deposition_on_walls(tp, rows, wall)
+            at = np.flatnonzero(wall)[defined]
+            normal[at] = d_wall[defined]
+            wall[:] = False
+            wall[at] = True
+            notes.walls = sorted(set(lay[wall].tolist()))
+            walls_lonely = lonely
     warnings = []
+    if notes.walls:
+        extra_note = (f"; {walls_lonely:,} with nothing printed beneath them (vertical across the track)"
+                      if walls_lonely else "")
+        warnings.append(f"normals: layers {_ranges(notes.walls)}: walls or spirals ({int(wall.sum()):,} points): "
+                        f"deposition direction from the point beneath{extra_note}")
     if notes.degenerate:
         warnings.append(f"normals: layers {_ranges(notes.degenerate)}: points on a single line (or fewer "
                         f"than 3): normals from neighbours along the line")
@@ -428,7 +470,7 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         worst = max(x[1] for x in notes.outliers)
         warnings.append(f"normals: layers {_ranges([x[0] for x in notes.outliers])}: a few points off the "
                         f"layer plane (spread up to {worst:.2f} mm); layer treated as planar")
-    return Normals(rows, normal, corrected, planar, tuple(warnings), outline)
+    return Normals(rows, normal, corrected, planar, tuple(warnings), outline, wall)
 
 
 # ---- the seed's method (baseline) ------------------------------------------------------------------

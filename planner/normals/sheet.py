@@ -32,7 +32,7 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 from ..progress import Progress
 from ..toolpath import Toolpath
 from .noise import track_noise_mm, z_quantum_mm
-from .walls import deposition_on_walls, layer_standing, wall_points
+from .walls import WALL_LAYER_SHARE, deposition_on_walls, layer_standing, wall_points
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -314,6 +314,9 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
         f = _quadric_fit(cloud, tree, real, max(r, 2 * opts.resample_mm))
         return f.normal[inv], np.ones(len(pts), dtype=bool), np.ones(len(pts), dtype=bool)
     stands = layer_standing(cloud, tree, real)[inv] if opts.walls else np.zeros(len(pts), dtype=bool)
+    if stands.mean() > WALL_LAYER_SHARE:
+        # a wall layer: the walls stage gives every point its direction, no sheet to estimate
+        return np.tile(UP, (len(pts), 1)), np.ones(len(pts), dtype=bool), stands
     use_fit = opts.method == "fit"
     radius = r
     if not use_fit and opts.noise_switch_mm > 0 and len(pts) >= 30:

@@ -136,15 +136,23 @@ def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.
     found = ok.any(axis=1)
     best = np.argmax(ok, axis=1)                 # candidates come nearest first
     r = rows[jj[np.arange(len(p)), best]]
-    # the point beneath: the nearest of the candidate and its feet on the segments into and out of it
+    # the point beneath: on the track through the candidate, a quadratic through it and its two
+    # neighbours (a chord would cut inside a curved track by its sagitta, tilting the direction);
+    # at a track's end, the nearer foot on its one segment
     n = len(tp)
     r_prev, r_next = np.maximum(r - 1, 0), np.minimum(r + 1, n - 1)
-    q0 = xyz[r]
-    fa = np.where(tp.extrude[r][:, None], _foot(p, xyz[r_prev], q0), q0)
-    fb = np.where(((r + 1 < n) & tp.extrude[r_next])[:, None], _foot(p, q0, xyz[r_next]), q0)
+    q0, qa, qb = xyz[r], xyz[r_prev], xyz[r_next]
+    has_a = tp.extrude[r]
+    has_b = (r + 1 < n) & tp.extrude[r_next]
+    d1 = 0.5 * (qb - qa)
+    curv = 0.5 * (qb - 2.0 * q0 + qa)
+    u = np.clip(np.sum((p - q0) * d1, axis=1) / np.maximum(np.sum(d1 * d1, axis=1), 1e-18), -1.0, 1.0)
+    on_curve = q0 + u[:, None] * d1 + (u * u)[:, None] * curv
+    fa = np.where(has_a[:, None], _foot(p, qa, q0), q0)
+    fb = np.where(has_b[:, None], _foot(p, q0, qb), q0)
     feet = np.stack((q0, fa, fb), axis=1)
     pick = np.argmin(np.sum((p[:, None, :] - feet) ** 2, axis=2), axis=1)
-    under = feet[np.arange(len(p)), pick]
+    under = np.where((has_a & has_b)[:, None], on_curve, feet[np.arange(len(p)), pick])
     off = p - under
     off = off - np.sum(off * t, axis=1)[:, None] * t
     # a foot that does not rise (a sharp turn of the track beneath) keeps the candidate's offset

@@ -109,15 +109,29 @@ def _add_example(sub) -> None:
     p.add_argument("output", help="G-code file to write")
     p.add_argument("--surface", choices=sorted(SURFACES), default="sphere")
     p.add_argument("--outline", choices=sorted(OUTLINES), default="square")
-    p.add_argument("--size", type=float, default=40.0, metavar="MM")
+    p.add_argument("--size", type=float, default=None, metavar="MM",
+                   help="side of the part (default 40) or diameter of the vase (default 30)")
     p.add_argument("--normals-csv", help="also write the exact normals (x,y,z,i,j,k)")
+    from .synth_vase import VASES
+    g = p.add_argument_group("vases (instead of a surface: a continuous spiral wall on a solid bottom)")
+    g.add_argument("--vase", choices=VASES,
+                   help="straight cylinder, flared (wall leaning out 20 deg) or wavy (a rim rising "
+                        "and falling along the path); --size is then its diameter")
+    g.add_argument("--vase-layers", choices=("turns", "one"), default="turns",
+                   help="a layer-change comment per turn (slicers' vase mode) or one for the whole "
+                        "spiral (a script's output)")
     p.set_defaults(func=_run_example)
 
 
 def _run_example(args, console: Console) -> int:
     from .synth import write_example
-    info = write_example(args.output, surface=args.surface, outline=args.outline,
-                         size_mm=args.size, normals_csv=args.normals_csv)
+    from .synth_vase import write_vase
+    if args.vase:
+        info = write_vase(args.output, args.vase, radius_mm=0.5 * (args.size or 30.0),
+                          layers=args.vase_layers, normals_csv=args.normals_csv)
+    else:
+        info = write_example(args.output, surface=args.surface, outline=args.outline,
+                             size_mm=args.size or 40.0, normals_csv=args.normals_csv)
     console.info(f"{args.output}: {info}")
     return EXIT_OK
 

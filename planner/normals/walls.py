@@ -9,7 +9,7 @@ Which points are walls: on a non-planar layer, a point where the layer is not a 
 the bed: it stands up (points close in XY far apart in Z: a spiral's turns, a wall's layers), or
 the layer is a lone track there (its XY neighbours lie on one line: nothing beside the bead to
 make a sheet), or its sheet normal is steep. A layer where most points are such is a wall layer
-and all its points take the direction from beneath; elsewhere only those points do.
+and all its points take the direction from beneath; elsewhere only the steep ones do.
 """
 from __future__ import annotations
 
@@ -84,7 +84,9 @@ def wall_points(rows_layer: np.ndarray, layer_nonplanar: np.ndarray, sheet_norma
     total = np.bincount(li, minlength=n_layers + 1)
     share = np.bincount(li, weights=cand, minlength=n_layers + 1) / np.maximum(total, 1)
     wall_layer = share > WALL_LAYER_SHARE
-    return cand | (layer_nonplanar & wall_layer[li])
+    # a few standing points in a sheet layer are the sheet's own small features (short zigzags of a
+    # post-processed curved layer): only steep sheet normals leave a sheet layer
+    return steep | (layer_nonplanar & wall_layer[li])
 
 
 def tangents(tp: Toolpath, rows: np.ndarray) -> np.ndarray:

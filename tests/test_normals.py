@@ -195,3 +195,75 @@ def test_repeated_passes_over_the_same_lines(recwarn):
     for nr in (once, again):
         err = np.degrees(np.arccos(np.clip(nr.normal @ exact, -1, 1)))
         assert np.isfinite(nr.normal).all() and err.max() < 0.1, err.max()
+
+
+# ---- walls and spiral vases: the deposition direction -------------------------------------------
+
+VASE_CASES = [("straight", "turns"), ("flared", "turns"), ("wavy", "turns"), ("straight", "one"),
+              ("wavy", "one")]
+
+
+@pytest.mark.parametrize("shape,layers", VASE_CASES)
+def test_vase_deposition_direction_meets_the_bar(shape, layers):
+    """Read from the G-code as a user's file would be: the wall's n is the build direction within
+    the wall (vertical, 20 deg outward, tilted along the path on the wavy rim), not its surface."""
+    from planner.gcode import parse_gcode_text
+    from planner.synth_vase import make_vase
+    part = make_vase(shape, layers=layers)
+    tp = parse_gcode_text(part.gcode, "vase.gcode")
+    rows = part.points()
+    assert np.allclose(tp.xyz_mm[tp.extrusion_points()], part.xyz_mm[rows])
+    assert tp.n_layers == (70 if layers == "turns" else 4)
+    nr = estimate_normals(tp)
+    _check_unit_up(nr, tp)
+    s = score_normals(part, rows, nr.normal).summary()
+    i = s["interior"]
+    assert i["n"] > 10000 and i["mean"] <= 0.5 and i["p99"] <= 2.0, s
+    lay = part.point_layer(rows)
+    wall = part.nonplanar_layer[lay]
+    assert np.array_equal(nr.wall, wall)
+    assert np.all(nr.normal[~wall] == [0.0, 0.0, 1.0])          # the solid bottom: planar layers
+    assert any("walls or spirals" in w for w in nr.warnings)
+    tilt = np.degrees(np.arccos(nr.normal[wall & (part.outline_mm[rows] > 1.0), 2]))
+    want = {"straight": (0.0, 0.5), "flared": (19.5, 20.5), "wavy": (0.0, 30.0)}[shape]
+    assert want[0] <= np.median(tilt) <= want[1] and tilt.max() <= want[1] + 1.0
+    if shape == "wavy":
+        assert tilt.max() > 20.0     # the rim's layers rise and fall by up to 26.6 deg
+
+
+def test_sheets_keep_their_normals_beside_walls(clean_parts):
+    """Turning the walls stage off changes nothing on parts made of sheets."""
+    p = clean_parts[("sine", "u")]
+    tp = p.to_toolpath()
+    a = estimate_normals(tp)
+    b = estimate_normals(tp, NormalOptions(walls=False))
+    assert not a.wall.any() and np.array_equal(a.normal, b.normal)
+
+
+def _short_wave(monkeypatch):
+    from planner import synth
+    w = 2 * np.pi / 20.0       # a 20 mm wave, 2 mm high: a disc fit leaves 0.005 mm of shape
+    monkeypatch.setitem(synth.SURFACES, "short_wave", synth.Surface(
+        "short_wave", lambda x, y, s: 2 * (1 + np.sin(w * x) * np.cos(w * y)),
+        lambda x, y, s: (2 * w * np.cos(w * x) * np.cos(w * y), -2 * w * np.sin(w * x) * np.sin(w * y)),
+        "test only"))
+
+
+def test_short_waves_and_coarse_rounding_are_not_noise(monkeypatch):
+    """A clean layer stays on the mesh: the surface's own shape and the file's two decimals are no
+    reason to switch to the (slower, smoother) fit."""
+    _short_wave(monkeypatch)
+    part = make_part("short_wave", "square", size_mm=40.0, n_nonplanar=2)
+    tp = part.to_toolpath()
+    nr = estimate_normals(tp)
+    assert not [w for w in nr.warnings if "noise" in w], nr.warnings
+    s = score_normals(part, nr.rows, nr.normal).summary()
+    fit = estimate_normals(tp, NormalOptions(method="fit"))
+    s_fit = score_normals(part, fit.rows, fit.normal).summary()
+    assert s["interior"]["mean"] <= 0.4 and s["interior"]["mean"] < s_fit["interior"]["mean"], (s, s_fit)
+    coarse = Toolpath(**{**tp.__dict__, "xyz_mm": np.round(tp.xyz_mm, 2)})
+    nr2 = estimate_normals(coarse)
+    assert not [w for w in nr2.warnings if "noise" in w], nr2.warnings
+    noisy = make_part("short_wave", "square", size_mm=40.0, n_nonplanar=2, noise_mm=0.02)
+    nr3 = estimate_normals(noisy.to_toolpath())
+    assert [w for w in nr3.warnings if "noise" in w]

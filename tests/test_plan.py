@@ -379,3 +379,22 @@ def test_stale_program_goes_when_a_new_plan_is_infeasible(tmp_path):
     assert main(["-q", "plan", str(EXAMPLE), "-o", str(tmp_path), "--place", "3000,0"]) == 3
     assert not (tmp_path / "dome_square.mod").exists()
     assert other.exists()
+
+
+def test_straight_spiral_vase_plans_with_the_nozzle_upright(tmp_path):
+    """A continuous spiral vase written as one layer (a script's output): the nozzle builds the
+    wall from above, it does not lie against the wall it prints."""
+    g = tmp_path / "vase.gcode"
+    assert main(["-q", "example", str(g), "--vase", "straight", "--vase-layers", "one"]) == 0
+    out = tmp_path / "vase_nps"
+    assert main(["-q", "plan", str(g), "-o", str(out), "--max-tilt", "40"]) == 0
+    pts = np.loadtxt(out / "vase.csv", delimiter=",", skiprows=1)
+    wall = pts[:, 2] > 1.5                        # above the 0.9 mm solid bottom
+    assert wall.sum() > 10000
+    n_tilt = np.degrees(np.arccos(np.clip(pts[wall, 5], -1, 1)))
+    assert n_tilt.max() < 1.0
+    t = _traj(out / "vase_traj.csv")
+    ext = t["extrude"] == 1
+    R = kin.quat_to_matrix(np.stack([t["qw"], t["qx"], t["qy"], t["qz"]], 1))
+    tilt = np.degrees(np.arccos(np.clip(-R[ext, 2, 2], -1, 1)))
+    assert tilt.max() < 1.0 and np.allclose(tilt, t["tilt"][ext], atol=0.01)

@@ -6,6 +6,11 @@ Angle error (deg) against the exact normals, on the non-planar layers only; "int
 more than 1 mm inside the outline, "outline" = within 1 mm of it (outer edge, hole edge, U mouth).
 0.45 mm raster, 0.3 mm layers, coordinates rounded to 0.001 mm, optional Gaussian z noise.
 "ours" is the default (`delaunay`, which switches noisy layers to the local fit by itself).
+
+Then the spiral vases (`planner.synth_vase`, 30 mm diameter, 20 mm wall on a 0.9 mm solid bottom),
+scored against their exact deposition directions on the spiral: "outline" there is the first and
+last millimetre of the wall's height; the outline column says how the layers are marked (a layer
+per turn, or one layer for the whole spiral).
 """
 from __future__ import annotations
 
@@ -13,6 +18,7 @@ import argparse
 
 from planner.normals import NormalOptions, estimate_normals, seed_normals
 from planner.synth import OUTLINES, SURFACES, make_part, score_normals
+from planner.synth_vase import VASES, make_vase
 
 
 def _cells(s: dict) -> str:
@@ -25,6 +31,7 @@ def main() -> None:
     ap.add_argument("--size", type=float, default=40.0)
     ap.add_argument("--noise", type=float, nargs="*", default=[0.0, 0.02])
     ap.add_argument("--method", default="delaunay", help="our method: delaunay (default) or fit")
+    ap.add_argument("--no-vases", action="store_true", help="leave out the spiral vase rows")
     a = ap.parse_args()
     print("| surface | outline | z noise mm | seed: interior mean / p99 / max | seed: outline p99 / max "
           "| ours: interior mean / p99 / max | ours: outline p99 / max |")
@@ -39,6 +46,17 @@ def main() -> None:
                 print(f"| {sname} | {oname} | {noise:g} | "
                       f"{_cells(score_normals(part, seed.rows, seed.normal).summary())} | "
                       f"{_cells(score_normals(part, ours.rows, ours.normal).summary())} |")
+    if a.no_vases:
+        return
+    for layers in ("turns", "one"):
+        for shape in VASES:
+            part = make_vase(shape, layers=layers)
+            tp = part.to_toolpath()
+            seed = seed_normals(tp)
+            ours = estimate_normals(tp, NormalOptions(method=a.method))
+            print(f"| vase {shape} | spiral, {'layer per turn' if layers == 'turns' else 'one layer'} | 0 | "
+                  f"{_cells(score_normals(part, seed.rows, seed.normal).summary())} | "
+                  f"{_cells(score_normals(part, ours.rows, ours.normal).summary())} |")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,13 @@
 """Seconds to read and estimate normals for a synthetic part of about a million extrusion points.
 
-    /work/venv/bin/python experiments/bench_normals.py [--size 165] [--nonplanar 10]
+    python experiments/bench_normals.py [--size 165] [--nonplanar 10] [--surface sphere] [--outline ring]
+    python experiments/bench_normals.py --surface wave --size 190 --nonplanar 3 --base 4   # the clean wave
 
 Most of the points sit on non-planar layers (the expensive case: planar layers are exact and cheap).
+"wave" (this script's own surface) is a short wave, 2 mm high with a 20 mm period: a quadric disc
+fit leaves about 0.005 mm of the surface's own shape, which the old noise check took for noise.
+"plain" is the per-layer Delaunay method without any filtering or fit (`seed_normals`) on the same
+points: reading plus our normals should take no longer than it.
 """
 from __future__ import annotations
 
@@ -13,8 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.normals import NormalOptions, estimate_normals
+from planner.normals import NormalOptions, estimate_normals, seed_normals
+from planner import synth
 from planner.synth import make_part, score_normals
+
+_W = 2 * np.pi / 20.0
+synth.SURFACES.setdefault("wave", synth.Surface(
+    "wave", lambda x, y, s: 2.0 * (1.0 + np.sin(_W * x) * np.cos(_W * y)),
+    lambda x, y, s: (2.0 * _W * np.cos(_W * x) * np.cos(_W * y), -2.0 * _W * np.sin(_W * x) * np.sin(_W * y)),
+    "2 mm high, 20 mm period (bench only)"))
 
 
 def main() -> None:
@@ -22,9 +34,15 @@ def main() -> None:
     ap.add_argument("--size", type=float, default=165.0)
     ap.add_argument("--nonplanar", type=int, default=10)
     ap.add_argument("--method", default="delaunay")
+    ap.add_argument("--surface", default="sphere")
+    ap.add_argument("--outline", default="ring")
+    ap.add_argument("--base", type=int, default=2, help="planar base layers")
+    ap.add_argument("--noise", type=float, default=0.0, help="z noise (mm) on the non-planar layers")
+    ap.add_argument("--no-plain", action="store_true", help="skip timing the plain Delaunay method")
     a = ap.parse_args()
     t = time.perf_counter()
-    part = make_part("sphere", "ring", size_mm=a.size, n_nonplanar=a.nonplanar, n_base=2)
+    part = make_part(a.surface, a.outline, size_mm=a.size, n_nonplanar=a.nonplanar, n_base=a.base,
+                     noise_mm=a.noise)
     t_gen = time.perf_counter() - t
     rows = part.points()
     on = part.nonplanar_layer[part.point_layer(rows)]
@@ -47,12 +65,21 @@ def main() -> None:
     t = time.perf_counter()
     nr = estimate_normals(tp, NormalOptions(method=a.method))
     normals_s = time.perf_counter() - t
+    for w in nr.warnings:
+        print(f"warning: {w}")
+    plain_s = None
+    if not a.no_plain:
+        t = time.perf_counter()
+        seed_normals(tp)
+        plain_s = time.perf_counter() - t
     # the reader may keep rows the synth does not (E-only moves): extrusion points line up in order
     s = score_normals(part, rows, nr.normal).summary()
     print(f"read:    {read_s:.2f} s" if read_s is not None else "read:    (planner.gcode not available)")
     print(f"normals: {normals_s:.2f} s ({1e6 * normals_s / len(rows):.1f} us per point, method {a.method})")
     if read_s is not None:
         print(f"total:   {read_s + normals_s:.2f} s")
+    if plain_s is not None:
+        print(f"plain:   {plain_s:.2f} s (per-layer Delaunay normals alone, seed_normals)")
     print(f"check:   interior mean {s['interior']['mean']:.3f} deg, max {s['interior']['max']:.2f}; "
           f"outline max {s['outline']['max']:.2f} deg")
 

@@ -139,10 +139,12 @@ class _Fit:
 
 
 def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: float,
-                 k: int | None = None, chunk: int = 20000, cubic: bool = False) -> _Fit:
+                 k: int | None = None, chunk: int = 20000, cubic: bool = False,
+                 coef: np.ndarray | None = None) -> _Fit:
     """Weighted least-squares height field z = c + g.(dx,dy) + quadratic (+ cubic) terms around
     each query point. The quadratic terms take curvature out of the slope; cubic ones also the
     third-order bias that a wide (noise-averaging) radius picks up, at the price of more variance.
+    `coef` (q, terms), if given, receives the fitted coefficients (in units of the radius).
 
     Neighbours with their own ridge keep thin (collinear) neighbourhoods solvable: the slope across a
     single line of points stays 0, so its normal is the vertical tilted only along the line."""
@@ -181,6 +183,8 @@ def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: fl
         ridge[:, 3:] = np.where(cnt >= 4 * p, 1e-4, 1e4)[:, None]
         M[:, np.arange(p), np.arange(p)] += ridge * sw[:, None]
         beta = np.linalg.solve(M, rhs[..., None])[..., 0]
+        if coef is not None:
+            coef[a:a + len(qq)] = beta
         g = beta[:, 1:3] / radius
         normal[a:a + len(qq)] = _unit(np.column_stack((-g[:, 0], -g[:, 1], np.ones(len(qq)))))
         res = dz - np.matmul(A, beta[..., None])[..., 0]
@@ -190,6 +194,32 @@ def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: fl
         cu, cv = np.sum(w * u, axis=1) / sw, np.sum(w * v, axis=1) / sw
         offset[a:a + len(qq)] = np.hypot(cu, cv)
     return _Fit(normal, rms, count, offset)
+
+
+def _fit_at_centres(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: float,
+                    cubic: bool) -> _Fit:
+    """`_quadric_fit` for a wide radius, solved once per grid cell of radius / 4 (at one query point
+    of the cell) instead of at every point: each point takes the slope of its nearest centre's
+    polynomial at its own position. A wide fit's polynomial holds over a quarter radius, and its
+    neighbour lists are what cost."""
+    cell = radius / 4.0
+    key = np.floor(query[:, :2] / cell).astype(np.int64)
+    key -= key.min(axis=0)
+    _, first = np.unique(key[:, 0] * (int(key[:, 1].max()) + 1) + key[:, 1], return_index=True)
+    centres = query[np.sort(first)]
+    beta = np.empty((len(centres), 10 if cubic else 6))
+    f = _quadric_fit(cloud, tree, centres, radius, cubic=cubic, coef=beta)
+    _, near = cKDTree(centres[:, :2]).query(query[:, :2], k=1)
+    u = (query[:, 0] - centres[near, 0]) / radius
+    v = (query[:, 1] - centres[near, 1]) / radius
+    b = beta[near]
+    gu = b[:, 1] + 2 * b[:, 3] * u + b[:, 4] * v
+    gv = b[:, 2] + b[:, 4] * u + 2 * b[:, 5] * v
+    if cubic:
+        gu += 3 * b[:, 6] * u * u + 2 * b[:, 7] * u * v + b[:, 8] * v * v
+        gv += b[:, 7] * u * u + 2 * b[:, 8] * u * v + 3 * b[:, 9] * v * v
+    normal = _unit(np.column_stack((-gu / radius, -gv / radius, np.ones(len(query)))))
+    return _Fit(normal, f.rms[near], f.count[near], f.offset[near])
 
 
 # ---- Delaunay vertex normals -----------------------------------------------------------------------
@@ -341,7 +371,8 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
             radius = float(np.clip(want, r, 4 * r))
             notes.noisy.append((layer, noise, radius))
     if use_fit:
-        f = _quadric_fit(cloud, tree, real, radius, cubic=opts.method != "fit")
+        fit = _fit_at_centres if radius >= 2.0 * opts.fit_radius_mm else _quadric_fit
+        f = fit(cloud, tree, real, radius, cubic=opts.method != "fit")
         return f.normal[inv], (f.offset > 0.3)[inv], stands
     mesh = _mesh_normals(cloud, opts)
     if mesh is None:

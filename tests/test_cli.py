@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from planner.cli import main
@@ -72,6 +73,24 @@ def test_normals_csv_of_the_example(tmp_path, capsys):
     assert rc == 0
     lines = out.read_text().splitlines()
     assert lines[0] == "x,y,z,i,j,k" and len(lines) == 15897 + 1
+
+
+def test_flared_vase_example_and_its_normals(tmp_path, capsys):
+    """`nps example --vase` writes the vase and its exact deposition directions; `nps normals` on
+    the G-code finds them: the wall leans out 20 deg and so does n."""
+    g, exact, got = tmp_path / "vase.gcode", tmp_path / "exact.csv", tmp_path / "vase.csv"
+    rc, _, _ = _run(capsys, ["example", str(g), "--vase", "flared", "--size", "24", "--normals-csv", str(exact)])
+    assert rc == 0
+    rc, _, err = _run(capsys, ["normals", str(g), "-o", str(got)])
+    assert rc == 0 and any("walls or spirals" in e for e in err)
+    a = np.loadtxt(exact, delimiter=",", skiprows=1)
+    b = np.loadtxt(got, delimiter=",", skiprows=1)
+    assert np.allclose(a[:, :3], b[:, :3])
+    wall = a[:, 2] > 2.0                                     # above the solid bottom's first mm
+    lean = np.degrees(np.arccos(a[wall, 5]))
+    assert wall.sum() > 5000 and np.allclose(lean, 20.0, atol=0.2)
+    err_deg = np.degrees(np.arccos(np.clip(np.sum(a[:, 3:] * b[:, 3:], axis=1), -1, 1)))
+    assert np.median(err_deg[wall]) < 0.2 and err_deg[wall].max() < 2.0
 
 
 def test_help_and_version(capsys):

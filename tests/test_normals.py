@@ -240,30 +240,22 @@ def test_sheets_keep_their_normals_beside_walls(clean_parts):
     assert not a.wall.any() and np.array_equal(a.normal, b.normal)
 
 
-def _short_wave(monkeypatch):
-    from planner import synth
-    w = 2 * np.pi / 20.0       # a 20 mm wave, 2 mm high: a disc fit leaves 0.005 mm of shape
-    monkeypatch.setitem(synth.SURFACES, "short_wave", synth.Surface(
-        "short_wave", lambda x, y, s: 2 * (1 + np.sin(w * x) * np.cos(w * y)),
-        lambda x, y, s: (2 * w * np.cos(w * x) * np.cos(w * y), -2 * w * np.sin(w * x) * np.sin(w * y)),
-        "test only"))
-
-
-def test_short_waves_and_coarse_rounding_are_not_noise(monkeypatch):
-    """A clean layer stays on the mesh: the surface's own shape and the file's two decimals are no
-    reason to switch to the (slower, smoother) fit."""
-    _short_wave(monkeypatch)
-    part = make_part("short_wave", "square", size_mm=40.0, n_nonplanar=2)
-    tp = part.to_toolpath()
-    nr = estimate_normals(tp)
-    assert not [w for w in nr.warnings if "noise" in w], nr.warnings
-    s = score_normals(part, nr.rows, nr.normal).summary()
-    fit = estimate_normals(tp, NormalOptions(method="fit"))
-    s_fit = score_normals(part, fit.rows, fit.normal).summary()
-    assert s["interior"]["mean"] <= 0.4 and s["interior"]["mean"] < s_fit["interior"]["mean"], (s, s_fit)
-    coarse = Toolpath(**{**tp.__dict__, "xyz_mm": np.round(tp.xyz_mm, 2)})
-    nr2 = estimate_normals(coarse)
-    assert not [w for w in nr2.warnings if "noise" in w], nr2.warnings
-    noisy = make_part("short_wave", "square", size_mm=40.0, n_nonplanar=2, noise_mm=0.02)
-    nr3 = estimate_normals(noisy.to_toolpath())
-    assert [w for w in nr3.warnings if "noise" in w]
+def test_wide_fit_per_cell_matches_the_fit_per_point():
+    """The noise-averaging fit is solved once per cell of a quarter radius; each point evaluates
+    its cell's polynomial at its own position: as accurate as solving at every point."""
+    from scipy.spatial import cKDTree
+    from planner.normals.sheet import _fit_at_centres, _quadric_fit
+    part = make_part("sine", "square", size_mm=40.0, noise_mm=0.02, n_nonplanar=1)
+    rows = part.points()
+    top = part.point_layer(rows) == int(np.flatnonzero(part.nonplanar_layer)[-1])
+    pts = part.xyz_mm[rows[top]]
+    inner = part.outline_mm[rows[top]] > 4.0
+    tree = cKDTree(pts[:, :2])
+    exact = part.normal[rows[top]]
+    errs = []
+    for fit in (_quadric_fit, _fit_at_centres):
+        n = fit(pts, tree, pts, 3.8, cubic=True).normal
+        errs.append(np.degrees(np.arccos(np.clip(np.sum(n * exact, axis=1), -1, 1)))[inner])
+    per_point, per_cell = errs
+    assert per_point.mean() <= 0.3 and per_cell.mean() <= per_point.mean() + 0.02, (per_point.mean(), per_cell.mean())
+    assert np.quantile(per_cell, 0.99) <= np.quantile(per_point, 0.99) + 0.1

@@ -10,8 +10,6 @@ the bead to the bead. Two stages, data flowing one way:
   points lie on a steep surface or have no sheet around them), the direction from the point
   beneath (the nearest earlier-printed point under it: the previous turn or layer) to the point,
   made perpendicular to the tangent.
-
-`noise` measures a layer's z noise along its tracks, for the sheet stage's switch to the fit.
 """
 from .sheet import NormalOptions, Normals, _verify, estimate_normals, seed_normals
 

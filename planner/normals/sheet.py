@@ -11,9 +11,9 @@ so those points get a local quadric fit of their neighbours instead.
 
 Method "fit" fits a quadric height field over `fit_radius_mm` around every point (KD-tree
 neighbours, weighted least squares, batched solves); it averages z noise away. With the default
-"delaunay" a layer whose z noise along its tracks exceeds `noise_switch_mm` (and three times the
-rounding its Z decimals imply) switches to the fit, with a radius chosen from the measured noise
-and point density (a warning says so).
+"delaunay" a layer whose measured z roughness exceeds `noise_switch_mm` switches to the fit, with a
+radius chosen from the measured noise and point density (a warning says so); a wide fit is solved
+once per cell of a quarter radius.
 
 The seed's two corrections are options: `verify` (chords to the nearest x / y neighbours must be
 perpendicular to the normal, else the neighbours' mean normal) and `border_mm` (normals within this
@@ -31,7 +31,6 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from ..progress import Progress
 from ..toolpath import Toolpath
-from .noise import track_noise_mm, z_quantum_mm
 from .walls import WALL_LAYER_SHARE, deposition_on_walls, layer_standing, wall_points
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -138,13 +137,17 @@ class _Fit:
     offset: np.ndarray      # (q,) |weighted centroid - query| / radius: one-sided neighbourhoods
 
 
+_EXPONENTS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3))
+
+
 def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: float,
                  k: int | None = None, chunk: int = 20000, cubic: bool = False,
-                 coef: np.ndarray | None = None) -> _Fit:
+                 coef: np.ndarray | None = None, residuals: bool = False) -> _Fit:
     """Weighted least-squares height field z = c + g.(dx,dy) + quadratic (+ cubic) terms around
     each query point. The quadratic terms take curvature out of the slope; cubic ones also the
     third-order bias that a wide (noise-averaging) radius picks up, at the price of more variance.
-    `coef` (q, terms), if given, receives the fitted coefficients (in units of the radius).
+    `coef` (q, terms), if given, receives the fitted coefficients (in units of the radius);
+    `rms` is computed only with `residuals` (NaN otherwise).
 
     Neighbours with their own ridge keep thin (collinear) neighbourhoods solvable: the slope across a
     single line of points stays 0, so its normal is the vertical tilted only along the line."""
@@ -154,7 +157,7 @@ def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: fl
     normal = np.empty((q, 3))
     rms, count, offset = np.empty(q), np.empty(q), np.empty(q)
     pad = np.vstack((cloud, np.zeros((1, 3))))
-    chunk = max(256, min(chunk, 1_000_000 // k))     # keep the (chunk, k, terms) blocks in cache-sized pieces
+    chunk = max(64, min(chunk, 250_000 // k))      # keep the (chunk, k) power arrays in cache-sized pieces
     for a in range(0, q, chunk):
         qq = query[a:a + chunk]
         d, idx = tree.query(qq[:, :2], k=k, distance_upper_bound=radius)
@@ -166,14 +169,24 @@ def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: fl
         v = (nb[..., 1] - qq[:, None, 1]) / radius
         dz = np.where(ok, nb[..., 2] - qq[:, None, 2], 0.0)
         u, v = np.where(ok, u, 0.0), np.where(ok, v, 0.0)
-        terms = [np.ones_like(u), u, v, u * u, u * v, v * v]
-        if cubic:
-            terms += [u * u * u, u * u * v, u * v * v, v * v * v]
-        A = np.stack(terms, axis=-1)
-        p = A.shape[-1]
-        Aw = A * w[..., None]
-        M = np.matmul(Aw.transpose(0, 2, 1), A)
-        rhs = np.matmul(Aw.transpose(0, 2, 1), dz[..., None])[..., 0]
+        # the normal equations from weighted moments sum(w u^i v^j): monomial products share
+        # them (28 sums for the cubic's 10 x 10 system) and no (chunk, k, terms) design matrix
+        # or batched product of tiny matrices is built
+        ex = _EXPONENTS[:10 if cubic else 6]
+        p = len(ex)
+        top = 2 * max(i + j for i, j in ex)
+        upow, vpow = [np.ones_like(u)], [np.ones_like(v)]
+        for _ in range(top):
+            upow.append(upow[-1] * u)
+            vpow.append(vpow[-1] * v)
+        wu = [w * x for x in upow]
+        mom = {(i, j): np.einsum("qk,qk->q", wu[i], vpow[j])
+               for i in range(top + 1) for j in range(top + 1 - i)}
+        M = np.empty((len(qq), p, p))
+        for x, (i1, j1) in enumerate(ex):
+            for y, (i2, j2) in enumerate(ex):
+                M[:, x, y] = mom[i1 + i2, j1 + j2]
+        rhs = np.stack([np.einsum("qk,qk->q", wu[i] * vpow[j], dz) for i, j in ex], axis=1)
         sw = w.sum(axis=1)
         cnt = ok.sum(axis=1)
         # higher terms need a spread of points; small neighbourhoods fall back to a plane
@@ -187,9 +200,12 @@ def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: fl
             coef[a:a + len(qq)] = beta
         g = beta[:, 1:3] / radius
         normal[a:a + len(qq)] = _unit(np.column_stack((-g[:, 0], -g[:, 1], np.ones(len(qq)))))
-        res = dz - np.matmul(A, beta[..., None])[..., 0]
-        dof = np.maximum(cnt - p, 1) / np.maximum(cnt, 1)
-        rms[a:a + len(qq)] = np.sqrt(np.sum(w * res * res, axis=1) / sw / dof)
+        if residuals:
+            res = dz - sum(beta[:, t, None] * upow[i] * vpow[j] for t, (i, j) in enumerate(ex))
+            dof = np.maximum(cnt - p, 1) / np.maximum(cnt, 1)
+            rms[a:a + len(qq)] = np.sqrt(np.sum(w * res * res, axis=1) / sw / dof)
+        else:
+            rms[a:a + len(qq)] = np.nan
         count[a:a + len(qq)] = cnt
         cu, cv = np.sum(w * u, axis=1) / sw, np.sum(w * v, axis=1) / sw
         offset[a:a + len(qq)] = np.hypot(cu, cv)
@@ -316,10 +332,9 @@ class _Notes:
 
 
 def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, layer: int,
-                   notes: _Notes, linked: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   notes: _Notes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normals, open-fan flags and standing-up flags (`walls.standing`) of one non-planar layer's
-    points `pts` (+ `extra` estimation points); `linked[i]`: point i is reached from point i-1 by
-    an extrusion move."""
+    points `pts` (+ `extra` estimation points)."""
     # one point per XY position over the points and the resampled ones together: retraced lines
     # (ironing, repeated passes) would otherwise stack coincident estimation points, which Qhull
     # drops and which zero the neighbour spacing; at a shared position the real point is kept
@@ -349,20 +364,13 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
         return np.tile(UP, (len(pts), 1)), np.ones(len(pts), dtype=bool), stands
     use_fit = opts.method == "fit"
     radius = r
-    if not use_fit and opts.noise_switch_mm > 0 and len(pts) >= 30:
-        # z noise: the least of a disc fit's residual (which also holds the surface's own
-        # higher-order shape: short waves) and the residual along the tracks (which also holds
-        # the kinks of z where a track turns), against the switch level and the rounding of the
-        # file's decimals
+    if not use_fit and opts.noise_switch_mm > 0 and nr >= 30:
+        # roughness of the layer: quadric residual at a spread of sample points (real points only)
         rtree = cKDTree(real[:, :2])
         probe = real[np.linspace(0, nr - 1, min(nr, 300)).astype(np.int64)]
-        pf = _quadric_fit(real, rtree, probe, max(r, 1.5))
-        along, windows = track_noise_mm(pts, linked)
+        pf = _quadric_fit(real, rtree, probe, max(r, 1.5), residuals=True)
         noise = float(np.median(pf.rms))
-        if windows >= 20:
-            noise = min(noise, along)
-        floor = 3.0 * z_quantum_mm(pts[:, 2]) / np.sqrt(12.0)
-        if noise > max(opts.noise_switch_mm, floor):
+        if noise > opts.noise_switch_mm:
             use_fit = True
             rho = float(np.median(pf.count)) / (np.pi * max(r, 1.5) ** 2)
             # slope noise of a quadric disc fit ~ 2 sigma / (r^2 sqrt(pi rho)); the cubic fit used
@@ -441,10 +449,7 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         ss = seg[sorder[sbounds[li + 1]:sbounds[li + 2]]]
         extra = _resample(tp.xyz_mm[ss - 1], tp.xyz_mm[ss], opts.resample_mm)
         own = _Notes()   # per layer, merged in layer order: the warnings stay deterministic
-        r_l = rows[sel]
-        linked = np.zeros(len(sel), dtype=bool)
-        linked[1:] = (r_l[1:] == r_l[:-1] + 1) & tp.extrude[r_l[1:]]
-        n_l, o_l, st_l = _layer_normals(p, extra, opts, li, own, linked)
+        n_l, o_l, st_l = _layer_normals(p, extra, opts, li, own)
         c = 0
         if opts.verify:
             n_l, c1 = _verify(p, n_l, opts.verify_dot)

@@ -212,6 +212,10 @@ def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: fl
     return _Fit(normal, rms, count, offset)
 
 
+_CENTRE_OFFSET = 0.1     # a cell's fit this one-sided (centroid offset / radius) is solved per point
+_CENTRE_RMS = 1.5        # ... and one whose residual is this many times the layer's median
+
+
 def _fit_at_centres(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: float,
                     cubic: bool) -> _Fit:
     """`_quadric_fit` for a wide radius, solved once per grid cell of radius / 4 (at one query point
@@ -224,7 +228,7 @@ def _fit_at_centres(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius:
     _, first = np.unique(key[:, 0] * (int(key[:, 1].max()) + 1) + key[:, 1], return_index=True)
     centres = query[np.sort(first)]
     beta = np.empty((len(centres), 10 if cubic else 6))
-    f = _quadric_fit(cloud, tree, centres, radius, cubic=cubic, coef=beta)
+    f = _quadric_fit(cloud, tree, centres, radius, cubic=cubic, coef=beta, residuals=True)
     _, near = cKDTree(centres[:, :2]).query(query[:, :2], k=1)
     u = (query[:, 0] - centres[near, 0]) / radius
     v = (query[:, 1] - centres[near, 1]) / radius
@@ -235,7 +239,15 @@ def _fit_at_centres(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius:
         gu += 3 * b[:, 6] * u * u + 2 * b[:, 7] * u * v + b[:, 8] * v * v
         gv += b[:, 7] * u * u + 2 * b[:, 8] * u * v + 3 * b[:, 9] * v * v
     normal = _unit(np.column_stack((-gu / radius, -gv / radius, np.ones(len(query)))))
-    return _Fit(normal, f.rms[near], f.count[near], f.offset[near])
+    rms, count, offset = f.rms[near], f.count[near], f.offset[near]
+    # near the outline a one-sided polynomial, and at a crease of the surface (a residual well
+    # above the layer's typical one) a misfitting one, does not hold a quarter radius away:
+    # solve at those points themselves
+    edge = np.flatnonzero((offset > _CENTRE_OFFSET) | (rms > _CENTRE_RMS * np.median(f.rms)))
+    if len(edge):
+        fe = _quadric_fit(cloud, tree, query[edge], radius, cubic=cubic)
+        normal[edge], offset[edge], count[edge] = fe.normal, fe.offset, fe.count
+    return _Fit(normal, rms, count, offset)
 
 
 # ---- Delaunay vertex normals -----------------------------------------------------------------------

@@ -26,6 +26,14 @@ def _cells(s: dict) -> str:
     return f"{i['mean']:.2f} / {i['p99']:.2f} / {i['max']:.2f} | {o['p99']:.2f} / {o['max']:.2f}"
 
 
+def _row(label: str, part, method: str) -> str:
+    tp = part.to_toolpath()
+    seed = seed_normals(tp)
+    ours = estimate_normals(tp, NormalOptions(method=method))
+    return (f"| {label} | {_cells(score_normals(part, seed.rows, seed.normal).summary())} | "
+            f"{_cells(score_normals(part, ours.rows, ours.normal).summary())} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=float, default=40.0)
@@ -40,23 +48,13 @@ def main() -> None:
         for sname in SURFACES:
             for oname in OUTLINES:
                 part = make_part(sname, oname, size_mm=a.size, noise_mm=noise, seed=0)
-                tp = part.to_toolpath()
-                seed = seed_normals(tp)
-                ours = estimate_normals(tp, NormalOptions(method=a.method))
-                print(f"| {sname} | {oname} | {noise:g} | "
-                      f"{_cells(score_normals(part, seed.rows, seed.normal).summary())} | "
-                      f"{_cells(score_normals(part, ours.rows, ours.normal).summary())} |")
+                print(_row(f"{sname} | {oname} | {noise:g}", part, a.method))
     if a.no_vases:
         return
     for layers in ("turns", "one"):
         for shape in VASES:
-            part = make_vase(shape, layers=layers)
-            tp = part.to_toolpath()
-            seed = seed_normals(tp)
-            ours = estimate_normals(tp, NormalOptions(method=a.method))
-            print(f"| vase {shape} | spiral, {'layer per turn' if layers == 'turns' else 'one layer'} | 0 | "
-                  f"{_cells(score_normals(part, seed.rows, seed.normal).summary())} | "
-                  f"{_cells(score_normals(part, ours.rows, ours.normal).summary())} |")
+            marks = "layer per turn" if layers == "turns" else "one layer"
+            print(_row(f"vase {shape} | spiral, {marks} | 0", make_vase(shape, layers=layers), a.method))
 
 
 if __name__ == "__main__":

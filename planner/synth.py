@@ -439,16 +439,21 @@ def make_part(surface: str = "sphere", outline: str = "square", *, size_mm: floa
     return part
 
 
-def write_example(path, *, surface: str = "sphere", outline: str = "square", size_mm: float = 40.0,
-                  normals_csv=None, **kw) -> str:
-    """Write a synthetic part's G-code (and optionally its exact normals as x,y,z,i,j,k); one-line summary."""
+def write_part(part: SynthPart, path, normals_csv=None) -> None:
+    """Write a generated part's G-code and, if asked, its exact normals (x,y,z,i,j,k)."""
     from .export import write_points_csv
-    part = make_part(surface, outline, size_mm=size_mm, **kw)
     with atomic_write(path) as f:
         f.write(part.gcode)
     if normals_csv:
         rows = part.points()
         write_points_csv(normals_csv, part.xyz_mm[rows], part.normal[rows])
+
+
+def write_example(path, *, surface: str = "sphere", outline: str = "square", size_mm: float = 40.0,
+                  normals_csv=None, **kw) -> str:
+    """Write a synthetic part's G-code (and optionally its exact normals as x,y,z,i,j,k); one-line summary."""
+    part = make_part(surface, outline, size_mm=size_mm, **kw)
+    write_part(part, path, normals_csv)
     i = part.info
     return (f"{surface} on {outline}, {size_mm:g} mm: {i['layers']} layers "
             f"({i['nonplanar_layers']} non-planar), {i['extrusion_points']:,} extrusion points, "

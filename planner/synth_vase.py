@@ -22,8 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .atomic import atomic_write
-from .synth import INFILL, PERIMETER, SynthPart, _chain, _circle, _raster, _subdivide, _Writer
+from .synth import INFILL, PERIMETER, SynthPart, _chain, _circle, _raster, _subdivide, _Writer, write_part
 
 VASES = ("straight", "flared", "wavy")
 
@@ -125,13 +124,8 @@ def make_vase(shape: str = "straight", *, radius_mm: float = 15.0, height_mm: fl
 
 def write_vase(path, shape: str = "straight", *, normals_csv=None, **kw) -> str:
     """Write a vase's G-code (and optionally its exact deposition directions); one-line summary."""
-    from .export import write_points_csv
     part = make_vase(shape, **kw)
-    with atomic_write(path) as f:
-        f.write(part.gcode)
-    if normals_csv:
-        rows = part.points()
-        write_points_csv(normals_csv, part.xyz_mm[rows], part.normal[rows])
+    write_part(part, path, normals_csv)
     i = part.info
     return (f"{shape} spiral vase, radius {part.size_mm / 2:g} mm: {i['layers']} layers "
             f"({i['nonplanar_layers']} in the spiral), {i['extrusion_points']:,} extrusion points, "

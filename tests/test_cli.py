@@ -79,7 +79,8 @@ def test_flared_vase_example_and_its_normals(tmp_path, capsys):
     """`nps example --vase` writes the vase and its exact deposition directions; `nps normals` on
     the G-code finds them: the wall leans out 20 deg and so does n."""
     g, exact, got = tmp_path / "vase.gcode", tmp_path / "exact.csv", tmp_path / "vase.csv"
-    rc, _, _ = _run(capsys, ["example", str(g), "--vase", "flared", "--size", "24", "--normals-csv", str(exact)])
+    rc, _, _ = _run(capsys, ["example", str(g), "--vase", "flared", "--size", "24",
+                             "--normals-csv", str(exact)])
     assert rc == 0
     rc, _, err = _run(capsys, ["normals", str(g), "-o", str(got)])
     assert rc == 0 and any("walls or spirals" in e for e in err)

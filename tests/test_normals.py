@@ -257,5 +257,6 @@ def test_wide_fit_per_cell_matches_the_fit_per_point():
         n = fit(pts, tree, pts, 3.8, cubic=True).normal
         errs.append(np.degrees(np.arccos(np.clip(np.sum(n * exact, axis=1), -1, 1)))[inner])
     per_point, per_cell = errs
-    assert per_point.mean() <= 0.3 and per_cell.mean() <= per_point.mean() + 0.02, (per_point.mean(), per_cell.mean())
+    assert per_point.mean() <= 0.3, per_point.mean()
+    assert per_cell.mean() <= per_point.mean() + 0.02, (per_point.mean(), per_cell.mean())
     assert np.quantile(per_cell, 0.99) <= np.quantile(per_point, 0.99) + 0.1

@@ -1,6 +1,8 @@
 """Normals against the exact ones of analytic parts, plus the corner cases of real input."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -260,3 +262,39 @@ def test_wide_fit_per_cell_matches_the_fit_per_point():
     assert per_point.mean() <= 0.3, per_point.mean()
     assert per_cell.mean() <= per_point.mean() + 0.02, (per_point.mean(), per_cell.mean())
     assert np.quantile(per_cell, 0.99) <= np.quantile(per_point, 0.99) + 0.1
+
+
+PUBLIC = Path(__file__).resolve().parents[2] / "shared" / "data" / "gcode" / "public"
+
+
+@pytest.mark.parametrize("name", ["CE3V3SE_willow_CURVED.gcode", "fork_wave_no_ironing.gcode"])
+def test_real_sheet_prints_keep_their_sheet_normals(name):
+    """Curved-bed and fork prints are sheets lying on the part: the walls stage leaves them alone."""
+    from planner.gcode import read_gcode
+    src = PUBLIC / name
+    if not src.exists():
+        pytest.skip(f"{src} not present")
+    tp = read_gcode(src)
+    a = estimate_normals(tp)
+    b = estimate_normals(tp, NormalOptions(walls=False))
+    assert not a.wall.any() and np.array_equal(a.normal, b.normal)
+    assert not a.planar_layer.all()
+
+
+def test_cam_part_in_one_layer_is_built_from_beneath():
+    """The CAM-written part of this file lands in one layer comment: its passes stack up inside
+    that layer, so it is no sheet; its beads are directed from the passes beneath them."""
+    from planner.gcode import read_gcode
+    src = PUBLIC / "prusaslicer_support_plus_nxcam_nonplanar.gcode"
+    if not src.exists():
+        pytest.skip(f"{src} not present")
+    tp = read_gcode(src)
+    nr = estimate_normals(tp)
+    assert np.isfinite(nr.normal).all()
+    assert np.allclose(np.linalg.norm(nr.normal, axis=1), 1.0, atol=1e-9)
+    lay = tp.layer[np.minimum(nr.rows + 1, len(tp) - 1)]
+    lay = np.where(tp.extrude[nr.rows], tp.layer[nr.rows], lay)
+    last = lay == lay.max()
+    assert last.sum() > 50000 and nr.wall[last].mean() > 0.9
+    assert (nr.normal[nr.wall, 2] > 0).all()
+    assert any("walls or spirals" in w for w in nr.warnings)

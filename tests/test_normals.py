@@ -1,6 +1,8 @@
 """Normals against the exact ones of analytic parts, plus the corner cases of real input."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -195,3 +197,104 @@ def test_repeated_passes_over_the_same_lines(recwarn):
     for nr in (once, again):
         err = np.degrees(np.arccos(np.clip(nr.normal @ exact, -1, 1)))
         assert np.isfinite(nr.normal).all() and err.max() < 0.1, err.max()
+
+
+# ---- walls and spiral vases: the deposition direction -------------------------------------------
+
+VASE_CASES = [("straight", "turns"), ("flared", "turns"), ("wavy", "turns"), ("straight", "one"),
+              ("wavy", "one")]
+
+
+@pytest.mark.parametrize("shape,layers", VASE_CASES)
+def test_vase_deposition_direction_meets_the_bar(shape, layers):
+    """Read from the G-code as a user's file would be: the wall's n is the build direction within
+    the wall (vertical, 20 deg outward, tilted along the path on the wavy rim), not its surface."""
+    from planner.gcode import parse_gcode_text
+    from planner.synth_vase import make_vase
+    part = make_vase(shape, layers=layers)
+    tp = parse_gcode_text(part.gcode, "vase.gcode")
+    rows = part.points()
+    assert np.allclose(tp.xyz_mm[tp.extrusion_points()], part.xyz_mm[rows])
+    assert tp.n_layers == (70 if layers == "turns" else 4)
+    nr = estimate_normals(tp)
+    _check_unit_up(nr, tp)
+    s = score_normals(part, rows, nr.normal).summary()
+    i = s["interior"]
+    assert i["n"] > 10000 and i["mean"] <= 0.5 and i["p99"] <= 2.0, s
+    lay = part.point_layer(rows)
+    wall = part.nonplanar_layer[lay]
+    assert np.array_equal(nr.wall, wall)
+    assert np.all(nr.normal[~wall] == [0.0, 0.0, 1.0])          # the solid bottom: planar layers
+    assert any("walls or spirals" in w for w in nr.warnings)
+    tilt = np.degrees(np.arccos(nr.normal[wall & (part.outline_mm[rows] > 1.0), 2]))
+    want = {"straight": (0.0, 0.5), "flared": (19.5, 20.5), "wavy": (0.0, 30.0)}[shape]
+    assert want[0] <= np.median(tilt) <= want[1] and tilt.max() <= want[1] + 1.0
+    if shape == "wavy":
+        assert tilt.max() > 20.0     # the rim's layers rise and fall by up to 26.6 deg
+
+
+def test_sheets_keep_their_normals_beside_walls(clean_parts):
+    """Turning the walls stage off changes nothing on parts made of sheets."""
+    p = clean_parts[("sine", "u")]
+    tp = p.to_toolpath()
+    a = estimate_normals(tp)
+    b = estimate_normals(tp, NormalOptions(walls=False))
+    assert not a.wall.any() and np.array_equal(a.normal, b.normal)
+
+
+def test_wide_fit_per_cell_matches_the_fit_per_point():
+    """The noise-averaging fit is solved once per cell of a quarter radius; each point evaluates
+    its cell's polynomial at its own position: as accurate as solving at every point."""
+    from scipy.spatial import cKDTree
+    from planner.normals.sheet import _fit_at_centres, _quadric_fit
+    part = make_part("sine", "square", size_mm=40.0, noise_mm=0.02, n_nonplanar=1)
+    rows = part.points()
+    top = part.point_layer(rows) == int(np.flatnonzero(part.nonplanar_layer)[-1])
+    pts = part.xyz_mm[rows[top]]
+    inner = part.outline_mm[rows[top]] > 4.0
+    tree = cKDTree(pts[:, :2])
+    exact = part.normal[rows[top]]
+    errs = []
+    for fit in (_quadric_fit, _fit_at_centres):
+        n = fit(pts, tree, pts, 3.8, cubic=True).normal
+        errs.append(np.degrees(np.arccos(np.clip(np.sum(n * exact, axis=1), -1, 1)))[inner])
+    per_point, per_cell = errs
+    assert per_point.mean() <= 0.3, per_point.mean()
+    assert per_cell.mean() <= per_point.mean() + 0.02, (per_point.mean(), per_cell.mean())
+    assert np.quantile(per_cell, 0.99) <= np.quantile(per_point, 0.99) + 0.1
+
+
+PUBLIC = Path(__file__).resolve().parents[2] / "shared" / "data" / "gcode" / "public"
+
+
+@pytest.mark.parametrize("name", ["CE3V3SE_willow_CURVED.gcode", "fork_wave_no_ironing.gcode"])
+def test_real_sheet_prints_keep_their_sheet_normals(name):
+    """Curved-bed and fork prints are sheets lying on the part: the walls stage leaves them alone."""
+    from planner.gcode import read_gcode
+    src = PUBLIC / name
+    if not src.exists():
+        pytest.skip(f"{src} not present")
+    tp = read_gcode(src)
+    a = estimate_normals(tp)
+    b = estimate_normals(tp, NormalOptions(walls=False))
+    assert not a.wall.any() and np.array_equal(a.normal, b.normal)
+    assert not a.planar_layer.all()
+
+
+def test_cam_part_in_one_layer_is_built_from_beneath():
+    """The CAM-written part of this file lands in one layer comment: its passes stack up inside
+    that layer, so it is no sheet; its beads are directed from the passes beneath them."""
+    from planner.gcode import read_gcode
+    src = PUBLIC / "prusaslicer_support_plus_nxcam_nonplanar.gcode"
+    if not src.exists():
+        pytest.skip(f"{src} not present")
+    tp = read_gcode(src)
+    nr = estimate_normals(tp)
+    assert np.isfinite(nr.normal).all()
+    assert np.allclose(np.linalg.norm(nr.normal, axis=1), 1.0, atol=1e-9)
+    lay = tp.layer[np.minimum(nr.rows + 1, len(tp) - 1)]
+    lay = np.where(tp.extrude[nr.rows], tp.layer[nr.rows], lay)
+    last = lay == lay.max()
+    assert last.sum() > 50000 and nr.wall[last].mean() > 0.9
+    assert (nr.normal[nr.wall, 2] > 0).all()
+    assert any("walls or spirals" in w for w in nr.warnings)

@@ -46,7 +46,14 @@ def _add_normals(sub) -> None:
     p.add_argument("gcode", help="G-code file")
     p.add_argument("-o", "--output", help="CSV to write (default: PART.csv beside the G-code)")
     _add_normal_options(p)
+    _add_machine_option(p)
     p.set_defaults(func=_run_normals)
+
+
+def _add_machine_option(p) -> None:
+    p.add_argument("--machine", metavar="FILE",
+                   help="5-axis printer whose rotary words (A B C U V W) the G-code carries: name "
+                        "in models/machines or TOML file (README: 'Five-axis G-code')")
 
 
 def _add_normal_options(p) -> None:
@@ -72,9 +79,11 @@ def _normal_options(args):
 
 def _read(args, console: Console):
     from .gcode import read_gcode
+    from .machine import load_machine
+    machine = load_machine(args.machine) if getattr(args, "machine", None) else None
     bar = console.bar("read", "lines")
     try:
-        tp = read_gcode(args.gcode, progress=bar)
+        tp = read_gcode(args.gcode, progress=bar, machine=machine)
     finally:
         bar.close()
     for w in tp.warnings:
@@ -84,12 +93,12 @@ def _read(args, console: Console):
 
 def _run_normals(args, console: Console) -> int:
     from .export import write_points_csv
-    from .normals import estimate_normals
+    from .pipeline import plan_normals
     tp = _read(args, console)
     opts = _normal_options(args)
     bar = console.bar("normals")
     try:
-        nr = estimate_normals(tp, opts, progress=bar)
+        nr = plan_normals(tp, opts, progress=bar)
     finally:
         bar.close()
     for w in nr.warnings:
@@ -111,10 +120,27 @@ def _add_example(sub) -> None:
     p.add_argument("--outline", choices=sorted(OUTLINES), default="square")
     p.add_argument("--size", type=float, default=40.0, metavar="MM")
     p.add_argument("--normals-csv", help="also write the exact normals (x,y,z,i,j,k)")
+    m = p.add_argument_group("5-axis")
+    m.add_argument("--machine", metavar="FILE",
+                   help="write the part as this 5-axis machine's G-code (rotary words; the nozzle "
+                        "along the exact normal): name in models/machines or TOML file")
+    m.add_argument("--inverse-time", action="store_true",
+                   help="with --machine: feeds as G93 inverse time (default G94 mm/min)")
     p.set_defaults(func=_run_example)
 
 
 def _run_example(args, console: Console) -> int:
+    if args.machine:
+        from .machine import load_machine
+        from .synth5 import write_five_axis_example
+        info = write_five_axis_example(
+            args.output, load_machine(args.machine), inverse_time=args.inverse_time,
+            surface=args.surface, outline=args.outline, size_mm=args.size,
+            normals_csv=args.normals_csv)
+        console.info(f"{args.output}: {info}")
+        return EXIT_OK
+    if args.inverse_time:
+        raise InputError("--inverse-time needs --machine")
     from .synth import write_example
     info = write_example(args.output, surface=args.surface, outline=args.outline,
                          size_mm=args.size, normals_csv=args.normals_csv)
@@ -355,6 +381,7 @@ def _add_plan(sub) -> None:
     r.add_argument("--fix-z-drops", action="store_true",
                    help="repair moves whose Z falls to 0 far below their layer (a fork bug)")
     _add_normal_options(p)
+    _add_machine_option(p)
     p.set_defaults(func=_run_plan)
 
 
@@ -370,7 +397,8 @@ def _run_plan(args, console: Console) -> int:
         speed_mm_s=args.speed, speed_scale=args.speed_scale, vel_scale=args.vel_scale,
         tcp_acc_mm_s2=args.tcp_acc, acc_scale=args.acc_scale, corner_speed=args.corner_speed,
         lift_mm=args.lift, max_lines=args.max_lines,
-        extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops)
+        extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops,
+        machine=args.machine)
     gcode = Path(args.gcode)
     outdir = Path(args.output) if args.output else gcode.with_name(gcode.stem + "_nps")
     bars: list = []

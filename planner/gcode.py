@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .machine import Machine
 from .progress import Progress
 from .toolpath import ROLE_INDEX, Toolpath, runs_from_extrude
 
@@ -54,14 +55,16 @@ MAX_EF = 1e9               # E and F values above this are absurd
 BLOCK_BYTES = 8 << 20      # bytes read per block (whole lines)
 _MOVE_EPS_MM = 1e-6        # a move shorter than this does not move
 _E_EPS_MM = 1e-9           # an E step below this is no step
+ROT_STEP_DEG = 1.0         # largest rotary turn of one piece of a split 5-axis extrusion move
 
 # ---- command table -----------------------------------------------------------------------------
 
 # kinds of the events kept from a block
 (K_G0, K_G1, K_G2, K_G3, K_HOME, K_SETPOS, K_CONT, K_INCH, K_MM, K_ABS, K_REL,
- K_EABS, K_EREL, K_PLANE_XY, K_PLANE_OTHER, K_BADUNITS) = range(16)
+ K_EABS, K_EREL, K_PLANE_XY, K_PLANE_OTHER, K_BADUNITS, K_DWELL, K_INVTIME, K_PERMIN,
+ K_ZOFF_SET, K_ZOFF_ADJ) = range(21)
 _MOTION = (K_G0, K_G1, K_G2, K_G3)
-_PARAM_KINDS = (K_G0, K_G1, K_G2, K_G3, K_HOME, K_SETPOS, K_CONT)
+_PARAM_KINDS = (K_G0, K_G1, K_G2, K_G3, K_HOME, K_SETPOS, K_CONT, K_DWELL)
 
 _COMMANDS: dict[tuple[str, int], int] = {
     ("G", 0): K_G0, ("G", 1): K_G1, ("G", 2): K_G2, ("G", 3): K_G3,
@@ -69,11 +72,15 @@ _COMMANDS: dict[tuple[str, int], int] = {
     ("G", 20): K_INCH, ("G", 21): K_MM, ("G", 70): K_BADUNITS, ("G", 71): K_BADUNITS,
     ("G", 90): K_ABS, ("G", 91): K_REL, ("M", 82): K_EABS, ("M", 83): K_EREL,
     ("G", 17): K_PLANE_XY, ("G", 18): K_PLANE_OTHER, ("G", 19): K_PLANE_OTHER,
+    ("G", 4): K_DWELL, ("G", 93): K_INVTIME, ("G", 94): K_PERMIN,
 }
-# the parameter letters we use, in column order
-_AXES = "XYZEFIJR"
+# the parameter letters we use, in column order: K is the tool vector's third component (I J K
+# on G0/G1), P and S a dwell's time (G4), A..W the rotary axes (5-axis files)
+_AXES = "XYZEFIJRKPSABCUVW"
 _COL = {c: i for i, c in enumerate(_AXES)}
-CX, CY, CZ, CE, CF, CI, CJ, CR = range(8)
+CX, CY, CZ, CE, CF, CI, CJ, CR, CK, CP, CS = range(11)
+C_ROT = tuple(range(11, 17))            # A B C U V W
+_LENGTH_COLS = np.array([c in "XYZEIJRK" for c in _AXES])   # G20 scales these (F: per mode)
 
 # command number -> kind for the letters G and M, built from _COMMANDS
 _CMD_LUT = np.full((2, 100), -1, dtype=np.int16)   # row 0: G, row 1: M
@@ -238,6 +245,10 @@ def _bad_word(block: bytes, pos: int) -> str:
 
 # ---- one block of lines ------------------------------------------------------------------------
 
+# a macro line: two or more letters / underscores before anything else (G1, M104, T0 have a digit)
+_MACRO_RE = re.compile(rb"(?m)^ *([A-Z][A-Z_][A-Z0-9_]*)([^\n]*)")
+_OFFSET_ARG_RE = re.compile(rb"\b(Z|Z_ADJUST) *= *([-+0-9.]+)")
+
 _HASH_K = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9,
                     0x27D4EB2F165667C5, 0x94D049BB133111EB], dtype=np.uint64)
 _WIN = 32  # bytes of a comment kept for matching (longer ones are marked truncated)
@@ -246,8 +257,9 @@ _WIN = 32  # bytes of a comment kept for matching (longer ones are marked trunca
 class _Reader:
     """Accumulates compact arrays block by block, then builds the Toolpath."""
 
-    def __init__(self, source: str):
+    def __init__(self, source: str, machine: Machine | None = None):
         self.source = source
+        self.machine = machine
         self.lines = 0
         self.header = ""
         self.ev_line: list[np.ndarray] = []
@@ -258,6 +270,7 @@ class _Reader:
         self.texts: list[str] = []
         self._text_id: dict[bytes, int] = {}
         self.blank = True
+        self.macros: dict[str, list[int]] = {}     # macro name -> [count, first line]
 
     def error(self, message: str, line: int | None) -> InputError:
         return InputError(message, self.source, line)
@@ -327,17 +340,50 @@ class _Reader:
 
         # parameters of the motion / G92 / G28 lines
         is_param = np.isin(ev_kind, _PARAM_KINDS)
-        vals = np.full((ev_line.size, 8), np.nan)
+        vals = np.full((ev_line.size, len(_AXES)), np.nan)
         if is_param.any():
             self._parse_params(text, code, cls, line_id, nl, line_start, lpos, lline,
                                ev_line, is_param, ev_kind, vals, l0)
 
-        self.ev_line.append(ev_line.astype(np.int64) + l0 + 1)
+        ev_line = ev_line.astype(np.int64) + l0 + 1
+        m_line, m_kind, m_val = self._macros(text.translate(_CODE_TABLE), nl, l0)
+        if m_line.size:
+            # a macro line has no command word, so its events only need slotting in by line
+            ev_line = np.concatenate((ev_line, m_line))
+            ev_kind = np.concatenate((ev_kind, m_kind))
+            vals = np.vstack((vals, m_val))
+            order = np.argsort(ev_line, kind="stable")
+            ev_line, ev_kind, vals = ev_line[order], ev_kind[order], vals[order]
+        self.ev_line.append(ev_line)
         self.ev_kind.append(ev_kind)
         self.ev_val.append(vals)
         semi = np.flatnonzero(a == 59)
         if semi.size:
             self._comments(np.frombuffer(block.upper(), dtype=np.uint8), semi, nl_raw, l0)
+
+    def _macros(self, utext: bytes, nl: np.ndarray, l0: int):
+        """Klipper-style macro lines (a word of two or more letters / underscores first, e.g.
+        PRINT_START, SET_PRESSURE_ADVANCE): counted for one summary warning; SET_GCODE_OFFSET's
+        Z= (set) and Z_ADJUST= (add) become Z-offset events (line, kind, values)."""
+        lines, kinds, zs = [], [], []
+        for m in _MACRO_RE.finditer(utext):
+            name = m.group(1).decode("latin-1")
+            ln = l0 + int(np.searchsorted(nl, m.start(1))) + 1
+            seen = self.macros.setdefault(name, [0, ln])
+            seen[0] += 1
+            if name == "SET_GCODE_OFFSET":
+                for key, v in _OFFSET_ARG_RE.findall(m.group(2)):
+                    try:
+                        z = float(v)
+                    except ValueError:
+                        raise self.error(f"SET_GCODE_OFFSET: malformed number {v.decode()!r}",
+                                         ln) from None
+                    lines.append(ln)
+                    kinds.append(K_ZOFF_SET if key == b"Z" else K_ZOFF_ADJ)
+                    zs.append(z)
+        val = np.full((len(zs), len(_AXES)), np.nan)
+        val[:, CZ] = zs
+        return np.array(lines, np.int64), np.array(kinds, np.int8), val
 
     def _word_at(self, block: bytes, pos: int) -> str:
         m = re.match(rb"[A-Za-z][^\sA-Za-z;(*]*", block[pos:pos + 40])
@@ -410,7 +456,7 @@ class _Reader:
         use = use[ev_kind[ev] != K_HOME]
         ev, c, v = ev_of_line[rline[use]], col[use], values[use]
         vals[ev, c] = v
-        lim = np.where((c == CE) | (c == CF), MAX_EF, MAX_COORD_MM)
+        lim = np.where(np.isin(c, (CE, CF, CP, CS)), MAX_EF, MAX_COORD_MM)
         absurd = ~(np.abs(v) <= lim)
         if absurd.any():
             k = int(np.flatnonzero(absurd)[0])
@@ -471,6 +517,7 @@ class _Reader:
         scale = _ffill(np.isin(kind, (K_INCH, K_MM)), np.where(kind == K_INCH, 25.4, 1.0), 1.0)
         g91 = _ffill(np.isin(kind, (K_ABS, K_REL)), kind == K_REL, False)
         m83 = _ffill(np.isin(kind, (K_EABS, K_EREL)), kind == K_EREL, False)
+        inv_time = _ffill(np.isin(kind, (K_INVTIME, K_PERMIN)), kind == K_INVTIME, False)
         e_rel = g91 | m83
         motion_kind = _ffill(np.isin(kind, _MOTION), kind, K_G1)
         kind = np.where(kind == K_CONT, motion_kind, kind)
@@ -480,19 +527,25 @@ class _Reader:
         if (is_arc & plane_other).any():
             k = int(np.flatnonzero(is_arc & plane_other)[0])
             raise self.error("arcs are supported in the XY plane only (G17)", int(line[k]))
-        val = val * scale[:, None]
+        # G20 scales lengths, and F only where it is a speed (G93's F is 1 / minutes)
+        col_scale = np.where(_LENGTH_COLS, scale[:, None], 1.0)
+        col_scale[:, CF] = np.where(inv_time, 1.0, scale)
+        val = val * col_scale
         present = ~np.isnan(val)
         is_move = np.isin(kind, _MOTION)
         home = kind == K_HOME
         setpos = kind == K_SETPOS
-        set_all = setpos & ~present[:, [CX, CY, CZ, CE]].any(axis=1)   # bare G92: all to 0
+        rot_cols = [c for c in C_ROT if present[:, c].any()]
+        pos_cols = [CX, CY, CZ] + rot_cols
+        set_all = setpos & ~present[:, pos_cols + [CE]].any(axis=1)   # bare G92: all to 0
+        bare_home = home & ~present[:, pos_cols].any(axis=1)
 
-        # positions: logical (as written) + G92 offset = physical
-        xyz = np.empty((line.size, 3))
-        for ax in (CX, CY, CZ):
+        # positions (and rotary angles): logical (as written) + G92 offset = physical
+        pos = np.empty((line.size, len(pos_cols)))
+        for j, ax in enumerate(pos_cols):
             v = np.nan_to_num(val[:, ax])
             has = present[:, ax]
-            homed = home & (has | ~present[:, [CX, CY, CZ]].any(axis=1))
+            homed = home & (has | bare_home)
             anchor = (is_move & has & ~g91) | (setpos & has) | set_all | homed
             anchor_val = np.where(homed | set_all, 0.0, v)
             delta = np.where(is_move & has & g91, v, 0.0)
@@ -502,7 +555,13 @@ class _Reader:
             if shifted.any():
                 jump = np.where(shifted, before - logical, 0.0)
                 logical = logical + _anchored_cumsum(homed, np.zeros(line.size), jump)
-            xyz[:, ax] = logical
+            pos[:, j] = logical
+        xyz = pos[:, :3]
+        zoff_set, zoff_adj = kind == K_ZOFF_SET, kind == K_ZOFF_ADJ
+        if (zoff_set | zoff_adj).any():
+            # Klipper's SET_GCODE_OFFSET: every later move ends that much higher
+            xyz[:, 2] += _anchored_cumsum(zoff_set, np.nan_to_num(val[:, CZ]),
+                                          np.where(zoff_adj, np.nan_to_num(val[:, CZ]), 0.0))
         ve = np.nan_to_num(val[:, CE])
         has_e = present[:, CE]
         e_anchor = (is_move & has_e & ~e_rel) | (setpos & has_e) | set_all
@@ -510,11 +569,23 @@ class _Reader:
                                  np.where(is_move & has_e & e_rel, ve, 0.0))
         e_before = np.concatenate(([0.0], e_log[:-1]))
         e_step = np.where(is_move & has_e, np.where(e_rel, ve, ve - e_before), 0.0)
-        feed = _ffill(is_move & present[:, CF], val[:, CF], 0.0) / 60.0
+        has_f = is_move & present[:, CF]
+        feed = _ffill(has_f & ~inv_time, val[:, CF], 0.0) / 60.0
+        inv_f = _ffill(has_f & inv_time, val[:, CF], np.nan)      # moves per minute (G93)
+        if (is_move & inv_time & np.isnan(inv_f)).any():
+            k = int(np.flatnonzero(is_move & inv_time & np.isnan(inv_f))[0])
+            raise self.error("inverse-time feed (G93) without F on the move", int(line[k]))
+        # I J K on a straight move: the tool vector in the part frame (modal, like every word)
+        lin = np.isin(kind, (K_G0, K_G1))
+        has_ijk = lin & present[:, [CI, CJ, CK]].any(axis=1)
+        dwell = kind == K_DWELL
+        self.dwell_line = line[dwell]
+        self.dwell_s = np.where(present[dwell, CP], np.nan_to_num(val[dwell, CP]) / 1000.0,
+                                np.nan_to_num(val[dwell, CS]))
 
         # rows: moves that name an axis or E, and homing
-        row_ev = np.flatnonzero((is_move & present[:, [CX, CY, CZ, CE, CI, CJ, CR]].any(axis=1))
-                                | home)
+        row_ev = np.flatnonzero((is_move & present[:, [CX, CY, CZ, CE, CI, CJ, CR, CK] + rot_cols]
+                                 .any(axis=1)) | home)
         if not row_ev.size:
             raise self.error("no G-code moves in file", None)
         r_xyz = np.vstack((np.zeros((1, 3)), xyz[row_ev]))
@@ -522,11 +593,21 @@ class _Reader:
         r_feed = np.concatenate(([0.0], feed[row_ev]))
         r_line = np.concatenate(([0], line[row_ev]))
         r_zword = np.concatenate(([False], present[row_ev, CZ]))   # the line names Z
+        r_inv = np.concatenate(([np.nan], np.where(inv_time[row_ev], inv_f[row_ev], np.nan)))
+        r_ang = np.vstack((np.zeros((1, len(rot_cols))), pos[row_ev, 3:]))
+        r_ijk = None
+        if has_ijk.any():
+            comp = [_ffill(has_ijk & present[:, c], val[:, c], 0.0) for c in (CI, CJ, CK)]
+            seen = np.maximum.accumulate(has_ijk)
+            vec = np.where(seen[:, None], np.stack(comp, axis=1), np.nan)
+            r_ijk = np.vstack((np.full((1, 3), np.nan), vec[row_ev]))
+        r_grp = np.arange(r_line.size)           # the move each row comes from (arcs split)
         far = ~(np.abs(r_xyz) <= MAX_COORD_MM).all(axis=1)
         if far.any():
             k = int(np.flatnonzero(far)[0])
             raise self.error(f"absurd position {r_xyz[k].round(3).tolist()} mm "
                              f"(|coordinate| > {MAX_COORD_MM:g} mm)", int(r_line[k]))
+        self._check_rotary(rot_cols, present, line, has_ijk)
         arcs = np.flatnonzero(np.isin(kind[row_ev], (K_G2, K_G3))) + 1
         if arcs.size:
             av, ap = val[row_ev[arcs - 1]], present[row_ev[arcs - 1]]
@@ -535,16 +616,36 @@ class _Reader:
             chord = np.hypot(*(r_xyz[arcs, :2] - r_xyz[arcs - 1, :2]).T)
             bad_r = r_form & ((chord < _MOVE_EPS_MM) |
                               (np.abs(np.nan_to_num(av[:, CR])) < chord / 2 - ARC_TOL_MM))
+            turning = (np.abs(r_ang[arcs] - r_ang[arcs - 1]) > 1e-9).any(axis=1)
             for bad, msg in ((no_centre, "arc without I/J or R"),
                              (bad_r, "arc radius R is smaller than half the chord "
-                                     "(or the R-form arc ends where it starts)")):
+                                     "(or the R-form arc ends where it starts)"),
+                             (turning, "an arc (G2/G3) that turns a rotary axis is not "
+                                       "supported: write it as G1 moves")):
                 if bad.any():
                     raise self.error(msg, int(r_line[arcs[np.flatnonzero(bad)[0]]]))
-            r_xyz, r_e, r_feed, r_line, r_zword = self._expand_arcs(
+            r_xyz, r_e, r_feed, r_line, r_zword, src = self._expand_arcs(
                 arcs, kind[row_ev[arcs - 1]] == K_G2, val[row_ev[arcs - 1]],
                 present[row_ev[arcs - 1]], r_xyz, r_e, r_feed, r_line, r_zword)
+            r_inv, r_ang, r_grp = r_inv[src], r_ang[src], r_grp[src]
+            r_ijk = None if r_ijk is None else r_ijk[src]
+        tool_dir = None
+        if rot_cols:
+            r_xyz, tool_dir, r_e, r_feed, r_line, r_zword, r_inv, r_grp = self._to_part(
+                rot_cols, r_xyz, r_ang, r_e, r_feed, r_line, r_zword, r_inv, r_grp)
+        elif r_ijk is not None:
+            norm = np.linalg.norm(r_ijk, axis=1)
+            if (norm < 1e-9).any():
+                k = int(np.flatnonzero(norm < 1e-9)[0])
+                raise self.error("tool vector I J K is zero", int(r_line[k]))
+            tool_dir = r_ijk / norm[:, None]
+        if np.isfinite(r_inv).any():
+            # G93: the move takes 1/F minutes, so its speed is its length (relative to the part)
+            # times F; every piece of a split move runs at the whole move's speed
+            seg = np.linalg.norm(np.diff(r_xyz, axis=0, prepend=r_xyz[:1]), axis=1)
+            length = np.bincount(r_grp, seg, minlength=int(r_grp.max()) + 1)[r_grp]
+            r_feed = np.where(np.isfinite(r_inv), length * np.nan_to_num(r_inv) / 60.0, r_feed)
         r_e[np.abs(r_e) < _E_EPS_MM] = 0.0
-
         # comments -> dialect, layers, roles
         dialect = self._dialect()
         texts = self.texts          # stored upper case
@@ -570,6 +671,8 @@ class _Reader:
             name = "slic3r-nonplanar"
 
         drops, zref = _z_drops(r_xyz[:, 2], layer, extrude)
+        if tool_dir is not None:
+            drops = drops[:0]       # the fork's bug is a 3-axis one
         if drops.size:
             # report the moves that command the low Z; rows after them only stay down there
             went = drops[r_zword[drops]] if r_zword[drops].any() else drops
@@ -595,15 +698,92 @@ class _Reader:
         # write thousands (`G1 X.. Y.. Z.. E0` repeats), and as rows they would cut extrusion runs
         # into pieces the robot must stop between
         keep = moved | (r_e != 0.0)
+        if tool_dir is not None:
+            # a turn on the spot re-aims the nozzle: the row keeps its new direction
+            turned = np.any(np.abs(np.diff(tool_dir, axis=0, prepend=tool_dir[:1])) > 1e-9, axis=1)
+            keep |= turned & ~np.isnan(tool_dir).any(axis=1)
         keep[0] = True
         if not keep.all():
             r_xyz, r_e, r_feed, layer, role, extrude, r_line = (
                 a[keep] for a in (r_xyz, r_e, r_feed, layer, role, extrude, r_line))
+            tool_dir = None if tool_dir is None else tool_dir[keep]
+        dwell_s = None
+        if self.dwell_line.size:
+            # a dwell waits where the last move before it ended
+            at = np.maximum(np.searchsorted(r_line, self.dwell_line, side="right") - 1, 0)
+            dwell_s = np.zeros(r_line.size)
+            np.add.at(dwell_s, at, self.dwell_s)
+            warn.append(f"G4 dwells: {self.dwell_line.size} ({float(self.dwell_s.sum()):.3g} s in "
+                        f"all, first at line {int(self.dwell_line[0])}) kept as waits")
+        warn.extend(self._macro_warnings())
+        if tool_dir is not None:
+            warn.append(self._direction_note(tool_dir, extrude))
         return Toolpath(
             xyz_mm=r_xyz, e_mm=r_e, feed_mm_s=r_feed, layer=layer,
             role=role.astype(np.int16), extrude=extrude, run=runs_from_extrude(extrude),
             line=r_line.astype(np.int64), source=self.source, dialect=name,
-            warnings=tuple(warn))
+            warnings=tuple(warn), tool_dir=tool_dir, dwell_s=dwell_s)
+
+    def _macro_warnings(self) -> list[str]:
+        if not self.macros:
+            return []
+        names = sorted(self.macros, key=lambda k: self.macros[k][1])
+        count = sum(c for c, _ in self.macros.values())
+        shown = ", ".join(f"{k} x{self.macros[k][0]}" for k in names[:8])
+        more = f" and {len(names) - 8} more" if len(names) > 8 else ""
+        offset = (" (SET_GCODE_OFFSET Z applied to the following moves)"
+                  if "SET_GCODE_OFFSET" in self.macros else "")
+        return [f"macros skipped: {count} lines ({shown}{more}; first at line "
+                f"{self.macros[names[0]][1]}){offset}"]
+
+    def _direction_note(self, tool_dir: np.ndarray, extrude: np.ndarray) -> str:
+        how = (f"machine '{self.machine.name}'" if self.machine is not None else
+               "I J K tool vectors")
+        up = tool_dir[extrude]
+        given = ~np.isnan(up).any(axis=1)
+        tilt = np.degrees(np.arccos(np.clip(up[given, 2], -1, 1)))
+        return (f"tool directions from the file ({how}): {int(given.sum()):,} of {up.shape[0]:,} "
+                f"extrusion moves, tilt from vertical max {tilt.max() if tilt.size else 0:.1f} deg")
+
+    def _check_rotary(self, rot_cols, present, line, has_ijk) -> None:
+        """Rotary words need the machine's geometry, and must name its axes."""
+        if not rot_cols:
+            return
+        letters = [_AXES[c] for c in rot_cols]
+        at = {a: int(line[np.flatnonzero(present[:, c])[0]]) for a, c in zip(letters, rot_cols)}
+        first = min(at.values())
+        if self.machine is None:
+            raise self.error(f"rotary axis words {', '.join(letters)} (a 5-axis file): give the "
+                             f"printer's axes with --machine FILE (README: 'Five-axis G-code')",
+                             first)
+        missing = [a for a in letters if a not in self.machine.letters]
+        if missing:
+            raise self.error(f"{', '.join(missing)} words, but machine '{self.machine.name}' has "
+                             f"the axes {', '.join(self.machine.letters)}", at[missing[0]])
+        if has_ijk.any():
+            raise self.error("I J K tool vectors and rotary words in one file: the direction "
+                             "must come from one of them", int(line[np.flatnonzero(has_ijk)[0]]))
+
+    def _to_part(self, rot_cols, xyz, ang, e, feed, line, zword, inv, grp):
+        """Machine words -> part frame (DESIGN.md, 5-axis input). The machine moves its axes
+        together in straight lines, so the tip's path relative to the part curves where a rotary
+        axis turns: extrusion moves are cut into pieces that turn at most ROT_STEP_DEG each."""
+        turn = np.abs(np.diff(ang, axis=0, prepend=ang[:1])).max(axis=1)
+        counts = np.where(e > 0, np.ceil(turn / ROT_STEP_DEG), 1).clip(1, 10_000).astype(np.int64)
+        if (counts > 1).any():
+            src = np.repeat(np.arange(counts.size), counts)
+            k = np.arange(src.size) - np.repeat(np.cumsum(counts) - counts, counts) + 1
+            t = (k / counts[src])[:, None]
+            prev = np.maximum(src - 1, 0)
+            xyz = xyz[prev] + (xyz[src] - xyz[prev]) * t
+            ang = ang[prev] + (ang[src] - ang[prev]) * t
+            e, feed, line, zword, inv, grp = ((e / counts)[src], feed[src], line[src],
+                                              zword[src], inv[src], grp[src])
+        full = np.zeros((xyz.shape[0], len(self.machine.axes)))
+        for j, c in enumerate(rot_cols):
+            full[:, self.machine.letters.index(_AXES[c])] = ang[:, j]
+        part, up = self.machine.to_part(xyz, full)
+        return part, up, e, feed, line, zword, inv, grp
 
     def _dialect(self) -> Dialect | None:
         for d in DIALECTS:
@@ -693,7 +873,7 @@ class _Reader:
         pts[last] = p1[aid[last]]
         rows = np.repeat(first_out[arcs], nseg) + k - 1
         out_xyz[rows] = pts
-        return out_xyz, out_e, feed[src], line[src], zword[src]
+        return out_xyz, out_e, feed[src], line[src], zword[src], src
 
 
 # ---- layers without comments -------------------------------------------------------------------
@@ -929,8 +1109,8 @@ def _blocks(chunks, source: str = "<string>", total_bytes: int | None = None):
 
 
 def _parse_stream(chunks, source: str, progress: Progress, total_bytes: int | None,
-                  fix_z_drops: bool) -> Toolpath:
-    reader = _Reader(source)
+                  fix_z_drops: bool, machine: Machine | None = None) -> Toolpath:
+    reader = _Reader(source, machine)
     for block, done in _blocks(chunks, source, total_bytes):
         reader.feed(block)
         if progress is not None:
@@ -945,8 +1125,9 @@ def _parse_stream(chunks, source: str, progress: Progress, total_bytes: int | No
 
 
 def read_gcode(path: str | os.PathLike, *, progress: Progress = None,
-               fix_z_drops: bool = False) -> Toolpath:
-    """Read a slicer G-code file into a Toolpath (streamed in blocks of whole lines)."""
+               fix_z_drops: bool = False, machine: Machine | None = None) -> Toolpath:
+    """Read a slicer G-code file into a Toolpath (streamed in blocks of whole lines); a 5-axis
+    file's rotary words need the `machine` that turns them into the part frame."""
     p = Path(path)
     src = str(path)
     if not p.exists():
@@ -957,14 +1138,14 @@ def read_gcode(path: str | os.PathLike, *, progress: Progress = None,
         size = p.stat().st_size
         with open(p, "rb") as fh:
             return _parse_stream(iter(lambda: fh.read(BLOCK_BYTES), b""), src, progress, size,
-                                 fix_z_drops)
+                                 fix_z_drops, machine)
     except PermissionError as exc:
         raise InputError(f"cannot read: {exc.strerror}", src, None) from None
 
 
 def parse_gcode_text(text: str | bytes, source: str = "<string>", *, progress: Progress = None,
-                     fix_z_drops: bool = False) -> Toolpath:
+                     fix_z_drops: bool = False, machine: Machine | None = None) -> Toolpath:
     """Parse G-code held in memory (tests, notebooks); same rules as read_gcode."""
     data = text.encode("utf-8") if isinstance(text, str) else bytes(text)
     chunks = (data[i:i + BLOCK_BYTES] for i in range(0, len(data), BLOCK_BYTES))
-    return _parse_stream(chunks, source, progress, len(data), fix_z_drops)
+    return _parse_stream(chunks, source, progress, len(data), fix_z_drops, machine)

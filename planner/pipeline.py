@@ -16,6 +16,8 @@ from . import kinematics as kin
 from .atomic import StagedOutputs
 from .cell import Cell, load_cell
 from .errors import InfeasiblePlan, InputError
+from .file_normals import normals_from_file
+from .machine import load_machine
 from .gcode import read_gcode, z_drops
 from .normals import NormalOptions, Normals, estimate_normals
 from .orient import OrientOptions, OrientReport, plan_orientation
@@ -52,6 +54,7 @@ class PlanOptions:
     extruder: str = "ao"                # ao | triggspeed | do | none
     rapid: bool = True                  # write the RAPID program (feasible plans only)
     fix_z_drops: bool = False           # repair the fork's Z-drop bug while reading
+    machine: str | None = None          # 5-axis machine (name in models/machines or TOML path)
 
     def validate(self) -> None:
         self.orient.validate()
@@ -141,6 +144,14 @@ def _refuse_z_drops(tp: Toolpath, gcode) -> None:
                          f"them to their layer's Z", str(gcode), int(tp.line[r]))
 
 
+def plan_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(),
+                 progress: Progress = None) -> Normals:
+    """The file's own tool directions where it gives them (5-axis, I J K), else estimated."""
+    if tp.tool_dir is None:
+        return estimate_normals(tp, opts, progress=progress)
+    return normals_from_file(tp, lambda t: estimate_normals(t, opts, progress=progress))
+
+
 def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
                progress_for: ProgressFactory = None) -> PlanResult:
     """Run every stage; an infeasible orientation stops before timing (no exception)."""
@@ -153,12 +164,13 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     stage_s["cell"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    tp = read_gcode(gcode, progress=bar("read"), fix_z_drops=opts.fix_z_drops)
+    machine = load_machine(opts.machine) if opts.machine else None
+    tp = read_gcode(gcode, progress=bar("read"), fix_z_drops=opts.fix_z_drops, machine=machine)
     stage_s["read"] = time.perf_counter() - t
     _refuse_z_drops(tp, gcode)
 
     t = time.perf_counter()
-    nr = estimate_normals(tp, opts.normals, progress=bar("normals"))
+    nr = plan_normals(tp, opts.normals, progress=bar("normals"))
     stage_s["normals"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -44,6 +44,10 @@ class Toolpath:
     source: str = ""          # file the path was read from
     dialect: str = ""         # detected slicer dialect
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    # (N, 3) unit direction from the tip back up the nozzle, part frame, as the file gives it
+    # (5-axis words with a machine file, or I J K); NaN rows: not given; None: a 3-axis file
+    tool_dir: np.ndarray | None = None
+    dwell_s: np.ndarray | None = None   # (N,) seconds waited (G4) after the move ends; None: none
 
     def __len__(self) -> int:
         return int(self.xyz_mm.shape[0])

@@ -714,7 +714,8 @@ class _Reader:
             dwell_s = np.zeros(r_line.size)
             np.add.at(dwell_s, at, self.dwell_s)
             warn.append(f"G4 dwells: {self.dwell_line.size} ({float(self.dwell_s.sum()):.3g} s in "
-                        f"all, first at line {int(self.dwell_line[0])}) kept as waits")
+                        f"all, first at line {int(self.dwell_line[0])}) recorded; the timed plan "
+                        f"does not wait for them yet")
         warn.extend(self._macro_warnings())
         if tool_dir is not None:
             warn.append(self._direction_note(tool_dir, extrude))
@@ -1017,7 +1018,10 @@ def _z_drops(z: np.ndarray, layer: np.ndarray, extrude: np.ndarray):
 # ---- public API --------------------------------------------------------------------------------
 
 def z_drops(tp: Toolpath) -> np.ndarray:
-    """Rows of `tp` whose Z falls to the bed far below their layer (the fork's lost-Z bug)."""
+    """Rows of `tp` whose Z falls to the bed far below their layer (the fork's lost-Z bug, a
+    3-axis one: none in files that carry tool directions)."""
+    if tp.tool_dir is not None:
+        return np.zeros(0, np.int64)
     return _z_drops(tp.xyz_mm[:, 2], tp.layer, tp.extrude)[0]
 
 

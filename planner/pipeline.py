@@ -6,7 +6,7 @@ atomically in one go. The CLI and notebooks call these; each stage stays usable 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -152,6 +152,19 @@ def plan_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(),
     return normals_from_file(tp, lambda t: estimate_normals(t, opts, progress=progress))
 
 
+def _note_steep_file_directions(nr: Normals, max_tilt_deg: float) -> Normals:
+    """The file's directions are what its printer did; a robot plan keeps to the tilt cone, so
+    say where that changes the nozzle's direction."""
+    tilt = np.degrees(np.arccos(np.clip(nr.normal[:, 2], -1.0, 1.0)))
+    steep = tilt > max_tilt_deg + 1e-9
+    if not steep.any():
+        return nr
+    msg = (f"tool directions: {int(steep.sum()):,} of {tilt.size:,} points tilt more than "
+           f"--max-tilt {max_tilt_deg:g} deg in the file (up to {tilt.max():.1f} deg): the plan "
+           f"holds them to the tilt cone")
+    return replace(nr, warnings=tuple(nr.warnings) + (msg,))
+
+
 def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
                progress_for: ProgressFactory = None) -> PlanResult:
     """Run every stage; an infeasible orientation stops before timing (no exception)."""
@@ -172,6 +185,8 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     t = time.perf_counter()
     nr = plan_normals(tp, opts.normals, progress=bar("normals"))
     stage_s["normals"] = time.perf_counter() - t
+    if tp.tool_dir is not None:
+        nr = _note_steep_file_directions(nr, opts.orient.max_tilt_deg)
 
     t = time.perf_counter()
     traj, orep = plan_orientation(tp, nr, cell, opts.orient, progress=bar("orient"))

@@ -986,13 +986,15 @@ def _infer_layers(z: np.ndarray, extrude: np.ndarray, moved_xy: np.ndarray,
 
 _DROP_LAYER_MM = 1.0   # "far below": more than this under the layer's median Z
 _BED_MM = 0.15         # ... and at the bed: below this and below half the lowest layer's Z
+_DROP_MAX_ROWS = 4     # ... and isolated: at most this many consecutive rows down there
 
 
 def _z_drops(z: np.ndarray, layer: np.ndarray, extrude: np.ndarray):
     """Rows between the first and last extrusion that sit at the bed while their layer is up.
 
-    A row is dropped when its Z is below min(_BED_MM, half the lowest layer's median Z) and more
-    than _DROP_LAYER_MM below its layer's median extrusion Z. Returns (dropped rows, reference Z
+    A row is dropped when its Z is below min(_BED_MM, half the lowest layer's median Z), more
+    than _DROP_LAYER_MM below its layer's median extrusion Z, and isolated (in a stretch of at
+    most _DROP_MAX_ROWS such rows, the moves before and after it up in the layer). Returns (dropped rows, reference Z
     per row = median extrusion Z of the row's layer)."""
     zref = np.full(z.size, np.nan)
     sel = extrude & (layer >= 0)
@@ -1012,7 +1014,17 @@ def _z_drops(z: np.ndarray, layer: np.ndarray, extrude: np.ndarray):
     inside = (np.arange(z.size) >= ext[0]) & (np.arange(z.size) <= ext[-1])
     with np.errstate(invalid="ignore"):
         drop = inside & (layer >= 0) & (z < floor) & (zref - z > _DROP_LAYER_MM)
-    return np.flatnonzero(drop), zref
+    rows = np.flatnonzero(drop)
+    if rows.size:
+        # the bug loses the Z of a loop's start point: a move or two, back up right after; a
+        # longer stretch at the bed is printed there on purpose (a part that one layer spans)
+        start = np.concatenate(([True], np.diff(rows) > 1))
+        gid = np.cumsum(start) - 1
+        first, last = rows[start], rows[np.concatenate((start[1:], [True]))]
+        up = floor + _DROP_LAYER_MM       # the moves around a lost Z are up at the layer
+        around = (z[np.maximum(first - 1, 0)] > up) & (z[np.minimum(last + 1, z.size - 1)] > up)
+        rows = rows[((np.bincount(gid) <= _DROP_MAX_ROWS) & around)[gid]]
+    return rows, zref
 
 
 # ---- public API --------------------------------------------------------------------------------

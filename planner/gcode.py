@@ -247,6 +247,7 @@ def _bad_word(block: bytes, pos: int) -> str:
 
 # a macro line: two or more letters / underscores before anything else (G1, M104, T0 have a digit)
 _MACRO_RE = re.compile(rb"(?m)^ *([A-Z][A-Z_][A-Z0-9_]*)([^\n]*)")
+_LOST_M83 = re.compile(r";[^\n]*\SM83\b")    # "...FOR PLAM83 ; relative extrusion"
 _OFFSET_ARG_RE = re.compile(rb"\b(Z|Z_ADJUST) *= *([-+0-9.]+)")
 
 _HASH_K = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9,
@@ -516,7 +517,14 @@ class _Reader:
         # modal state
         scale = _ffill(np.isin(kind, (K_INCH, K_MM)), np.where(kind == K_INCH, 25.4, 1.0), 1.0)
         g91 = _ffill(np.isin(kind, (K_ABS, K_REL)), kind == K_REL, False)
-        m83 = _ffill(np.isin(kind, (K_EABS, K_EREL)), kind == K_EREL, False)
+        e_mode = np.isin(kind, (K_EABS, K_EREL))
+        # a header that lost a newline can swallow "M83" into a comment (S4_Slicer's sample);
+        # with no E mode command anywhere, E is read as the slicer meant it, and said so
+        lost_m83 = not e_mode.any() and _LOST_M83.search(self.header) is not None
+        if lost_m83:
+            warn.append("E read as relative: the file has no M82/M83 command, but 'M83' stands "
+                        "inside a comment near its start (a lost newline?)")
+        m83 = _ffill(e_mode, kind == K_EREL, lost_m83)
         inv_time = _ffill(np.isin(kind, (K_INVTIME, K_PERMIN)), kind == K_INVTIME, False)
         e_rel = g91 | m83
         motion_kind = _ffill(np.isin(kind, _MOTION), kind, K_G1)

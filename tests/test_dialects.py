@@ -137,6 +137,18 @@ def test_m486_labels_and_z_hops_do_not_cut_layers():
         assert np.allclose(tp.xyz_mm[tp.extrude & (tp.layer == k), 2], z)
 
 
+def test_m83_lost_in_a_header_comment_reads_relative_e_with_a_warning():
+    """S4_Slicer's header lost newlines, so 'M83 ; relative extrusion' ends up in a comment:
+    with no E mode command at all, E is read as relative (and said so); a real M82 wins."""
+    body = "G1 X0 Y0 Z0.3 F600\nG1 X10 E0.4\nG1 X20 E0.4\nG1 X30 E0.4\n"
+    lost = "M104 S205 ; heat to 205C for PLAM83 ; relative extrusion\nG90\n" + body
+    tp = parse_gcode_text(lost)
+    assert tp.extrude.sum() == 3 and np.allclose(tp.e_mm[tp.extrude], 0.4)
+    assert any(w.startswith("E read as relative") for w in tp.warnings)
+    tp = parse_gcode_text(lost.replace("G90\n", "G90\nM82\n"))
+    assert tp.extrude.sum() == 1 and not any("relative" in w for w in tp.warnings)
+
+
 def test_a_layer_that_starts_at_the_bed_is_not_the_fork_z_drop(tmp_path):
     """One layer comment over a ramp from the bed to 10 mm (a CAM part written as one layer):
     its first moves sit at the bed far below the layer's median Z, but they are not isolated,

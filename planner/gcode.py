@@ -22,12 +22,21 @@ Choices a user may need to know:
   or "wipe" when they move in XY while retracting.
 - Z drops (a known bug of the non-planar Slic3r fork: a move inside the print goes to the bed,
   below min(0.15 mm, half the lowest layer's Z), while its layer's median extrusion Z is more than
-  1 mm up) are reported in Toolpath.warnings with their lines and left as they are; with
+  1 mm up; at most 4 such rows in a row, the moves around them up in the layer; 3-axis files) are reported in Toolpath.warnings with their lines and left as they are; with
   fix_z_drops=True their Z is set to the layer's median extrusion Z and the warning says so.
 - Lines end at LF, CRLF or a lone CR (classic Mac files), as for the firmware. UTF-8 (with or
   without a byte-order mark) and UTF-16/32 with a byte-order mark are read; files that are
   something else (gzip, ZIP/3MF, binary .bgcode, STL, other binary data) get one message that says
   what they are, from the first block, without reading the rest.
+- 5-axis files: rotary words (A B C U V W) need a Machine (planner/machine.py): every row is
+  turned into the part frame and Toolpath.tool_dir holds the nozzle's direction (extrusion moves
+  that turn a rotary axis are cut into pieces of at most ROT_STEP_DEG); without one the first
+  rotary word is an error. I J K on G0/G1 are a part-frame tool vector (modal). G93 inverse-time
+  feeds become speeds from the move's part-frame length; G94 switches back.
+- Klipper macro lines (a multi-letter word first) are skipped with one summary warning;
+  SET_GCODE_OFFSET Z= / Z_ADJUST= shift the Z of the following moves. G4 dwells are kept in
+  Toolpath.dwell_s (seconds after the move before them). With no M82/M83 command anywhere but
+  "M83" inside a header comment (a lost newline), E is read as relative, with a warning.
 - Not interpreted: firmware retraction (G10/G11: the travels around them carry no E anyway), tool
   changes (T, no tool offsets), G2/G3 turn counts (P), G2/G3 outside the XY plane (an error),
   exponents in numbers ("X1e5" reads as X1 E5, as Marlin reads it), a ';' inside a '( )' comment

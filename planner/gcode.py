@@ -734,6 +734,9 @@ class _Reader:
                         f"all, first at line {int(self.dwell_line[0])}) recorded; the timed plan "
                         f"does not wait for them yet")
         warn.extend(self._macro_warnings())
+        if self.machine is not None and not rot_cols:
+            warn.append(f"machine '{self.machine.name}' given, but the file has no rotary words "
+                        f"({', '.join(self.machine.letters)}): read as a 3-axis file")
         if tool_dir is not None:
             warn.append(self._direction_note(tool_dir, extrude))
         return Toolpath(

@@ -589,8 +589,11 @@ class _Reader:
         has_f = is_move & present[:, CF]
         feed = _ffill(has_f & ~inv_time, val[:, CF], 0.0) / 60.0
         inv_f = _ffill(has_f & inv_time, val[:, CF], np.nan)      # moves per minute (G93)
-        if (is_move & inv_time & np.isnan(inv_f)).any():
-            k = int(np.flatnonzero(is_move & inv_time & np.isnan(inv_f))[0])
+        # a rapid (G0) needs no F under G93: without one it keeps the last mm/min feed
+        rapid = kind == K_G0
+        inv_f = np.where(rapid & ~has_f, np.nan, inv_f)
+        if (is_move & ~rapid & inv_time & np.isnan(inv_f)).any():
+            k = int(np.flatnonzero(is_move & ~rapid & inv_time & np.isnan(inv_f))[0])
             raise self.error("inverse-time feed (G93) without F on the move", int(line[k]))
         # I J K on a straight move: the tool vector in the part frame (modal, like every word)
         lin = np.isin(kind, (K_G0, K_G1))

@@ -74,9 +74,10 @@ def test_g93_inverse_time_feed_in_a_three_axis_file():
     """G93: the move takes 1/F minutes, so a 6 mm move at F300 runs at 6 mm / 0.2 s = 30 mm/s;
     G94 switches back to mm/min (and a G93 F is not a mm/min feed for later G94 moves)."""
     text = ("G21\nG90\nM83\nG1 X0 Y0 Z0.3 F1200\nG93\nG1 X6 E0.3 F300\nG1 X9 E0.2 F100\n"
-            "G94\nG1 X19 E0.5\nG1 X29 E0.5 F600\n")
+            "G0 X9 Y4\nG94\nG1 X19 E0.5\nG1 X29 E0.5 F600\n")
     tp = parse_gcode_text(text)
-    assert np.allclose(tp.feed_mm_s[2:], [30.0, 5.0, 20.0, 10.0])
+    # the G0 under G93 without F keeps the last mm/min feed
+    assert np.allclose(tp.feed_mm_s[2:], [30.0, 5.0, 20.0, 20.0, 10.0])
 
 
 def test_g93_move_without_f_is_refused():

@@ -51,12 +51,16 @@ import re
 import warnings as _warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from .errors import InputError
-from .machine import Machine
 from .progress import Progress
 from .toolpath import ROLE_INDEX, Toolpath, runs_from_extrude
+
+if TYPE_CHECKING:                      # the reader only calls a Machine it is given
+    from .machine import Machine
 
 ARC_TOL_MM = 0.01          # max chord error when arcs are linearised
 MAX_COORD_MM = 1e5         # |X|, |Y|, |Z|, |I|, |J|, |R| above this is absurd

@@ -17,18 +17,13 @@ from __future__ import annotations
 
 import importlib.resources
 import re
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .cell import _Doc
 from .errors import InputError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 ROTARY_LETTERS = "ABCUVW"
 _MACHINES_PACKAGE = "planner.models.machines"
@@ -109,23 +104,14 @@ def list_machines() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
-class _MachineDoc:
-    """The TOML text with the line of each [[axis]] header and key, for error messages."""
-
-    def __init__(self, path: str, text: str):
-        self.path = path
-        self.lines = text.splitlines()
-        try:
-            self.data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
-            m = re.search(r"\(at line (\d+), column \d+\)", str(e))
-            msg = re.sub(r"\s*\(at line \d+, column \d+\)", "", str(e))
-            raise InputError(f"bad TOML: {msg}", path, int(m.group(1)) if m else None) from None
+class _MachineDoc(_Doc):
+    """The parsed TOML (bad TOML: an InputError with its line, as for cells) that can say on
+    which line a key of the n-th [[axis]] table is, for error messages."""
 
     def line(self, axis: int | None, key: str | None) -> int | None:
         """Line of `key` in the axis-th [[axis]] table (None: top level), or of that header."""
         k = -1
-        for i, raw in enumerate(self.lines, start=1):
+        for i, raw in enumerate(self.text.splitlines(), start=1):
             s = raw.strip()
             if re.match(r"\[\[\s*axis\s*\]\]", s):
                 k += 1

@@ -214,3 +214,20 @@ def test_example_cli_writes_five_axis_file_that_plans(tmp_path, capsys):
 def test_inverse_time_without_machine_is_an_option_error(tmp_path, capsys):
     assert main(["-q", "example", str(tmp_path / "x.gcode"), "--inverse-time"]) == 2
     assert "--machine" in capsys.readouterr().err
+
+
+def test_partial_tool_vectors_estimate_only_the_rest():
+    """I J K from the last layer on: those points keep the file's vector, the earlier ones get
+    estimated normals (the planar layers: straight up), and a warning says how many."""
+    part = make_part("sphere", "square", size_mm=16.0)
+    last = int(part.layer.max())
+    text = part.gcode.replace(f"; move to next layer ({last})",
+                              f"I0 J0.6 K0.8 ; move to next layer ({last})")
+    tp = parse_gcode_text(text)
+    nr = plan_normals(tp)
+    after = tp.line[nr.rows] > text[:text.index("I0 J0.6")].count("\n") + 1
+    assert after.any() and (~after).any()
+    assert np.allclose(nr.normal[after], [0, 0.6, 0.8])
+    planar = tp.layer[nr.rows] < 4
+    assert np.allclose(nr.normal[planar & ~after], [0, 0, 1], atol=1e-6)
+    assert any("have no tool direction in the file: estimated" in w for w in nr.warnings)

@@ -262,6 +262,10 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
     metrics = {"normal_corrections": int(res.normals.corrected),
                "layers": int(res.toolpath.n_layers), "runs": int(res.toolpath.n_runs),
                "orient": orient}
+    dwell = res.toolpath.dwell_s
+    if dwell is not None:
+        # G4 waits the G-code asks for; the timed plan (cycle_time_s) does not include them yet
+        metrics["dwells"] = {"rows": int(np.count_nonzero(dwell)), "total_s": float(dwell.sum())}
     dips = None
     if res.timing is not None:
         tr = res.timing

@@ -182,10 +182,12 @@ def test_aim_points_the_nozzle_along_the_normal():
     n = rng.normal(size=(200, 3))
     n[:, 2] = np.abs(n[:, 2]) + 0.3
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    for name in ("table_table", "head_table"):
+    p = rng.uniform(-30, 30, size=(200, 3))
+    for name in ("table_table", "head_table", "open5x", "s4_core_r_theta"):
         m = load_machine(name)
-        _, up = m.to_part(np.zeros((200, 3)), aim(m, n))
-        assert _angle_deg(up, n).max() < 1e-5
+        words = aim(m, n)
+        part, up = m.to_part(m.from_part(p, words), words)
+        assert _angle_deg(up, n).max() < 1e-5 and np.abs(part - p).max() < 1e-9
 
 
 def test_example_cli_writes_five_axis_file_that_plans(tmp_path, capsys):

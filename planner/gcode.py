@@ -259,7 +259,7 @@ def _bad_word(block: bytes, pos: int) -> str:
 # ---- one block of lines ------------------------------------------------------------------------
 
 # a macro line: two or more letters / underscores before anything else (G1, M104, T0 have a digit)
-_MACRO_RE = re.compile(rb"(?m)^ *([A-Z][A-Z_][A-Z0-9_]*)([^\n]*)")
+_MACRO_RE = re.compile(rb" *([A-Z][A-Z_][A-Z0-9_]*)([^\n]*)")
 _LOST_M83 = re.compile(r";[^\n]*\SM83\b")    # "...FOR PLAM83 ; relative extrusion"
 _OFFSET_ARG_RE = re.compile(rb"\b(Z|Z_ADJUST) *= *([-+0-9.]+)")
 
@@ -360,7 +360,13 @@ class _Reader:
                                ev_line, is_param, ev_kind, vals, l0)
 
         ev_line = ev_line.astype(np.int64) + l0 + 1
-        m_line, m_kind, m_val = self._macros(text.translate(_CODE_TABLE), nl, l0)
+        # macro lines: the first letter of the line followed by a letter or '_' (G1, M104, T0
+        # have a digit there); the regex then reads only those few lines
+        first_letter = lpos[np.concatenate(([True], lline[1:] != lline[:-1]))] if lpos.size \
+            else lpos
+        follow = codep[first_letter + 1]
+        cand = first_letter[_IS_LETTER[follow] | (follow == 95)]
+        m_line, m_kind, m_val = self._macros(code, cand, line_id, nl, l0)
         if m_line.size:
             # a macro line has no command word, so its events only need slotting in by line
             ev_line = np.concatenate((ev_line, m_line))
@@ -375,14 +381,21 @@ class _Reader:
         if semi.size:
             self._comments(np.frombuffer(block.upper(), dtype=np.uint8), semi, nl_raw, l0)
 
-    def _macros(self, utext: bytes, nl: np.ndarray, l0: int):
+    def _macros(self, code: np.ndarray, cand: np.ndarray, line_id: np.ndarray, nl: np.ndarray,
+                l0: int):
         """Klipper-style macro lines (a word of two or more letters / underscores first, e.g.
-        PRINT_START, SET_PRESSURE_ADVANCE): counted for one summary warning; SET_GCODE_OFFSET's
-        Z= (set) and Z_ADJUST= (add) become Z-offset events (line, kind, values)."""
+        PRINT_START, SET_PRESSURE_ADVANCE) among the candidate first letters `cand`: counted for
+        one summary warning; SET_GCODE_OFFSET's Z= (set) and Z_ADJUST= (add) become Z-offset
+        events (line, kind, values)."""
         lines, kinds, zs = [], [], []
-        for m in _MACRO_RE.finditer(utext):
+        for pos in cand.tolist():
+            li = int(line_id[pos])
+            start = int(nl[li - 1]) + 1 if li > 0 else 0
+            m = _MACRO_RE.fullmatch(code[start:int(nl[li])].tobytes())
+            if m is None:                       # something before the word: not a macro line
+                continue
             name = m.group(1).decode("latin-1")
-            ln = l0 + int(np.searchsorted(nl, m.start(1))) + 1
+            ln = l0 + li + 1
             seen = self.macros.setdefault(name, [0, ln])
             seen[0] += 1
             if name == "SET_GCODE_OFFSET":
@@ -549,9 +562,9 @@ class _Reader:
             k = int(np.flatnonzero(is_arc & plane_other)[0])
             raise self.error("arcs are supported in the XY plane only (G17)", int(line[k]))
         # G20 scales lengths, and F only where it is a speed (G93's F is 1 / minutes)
-        col_scale = np.where(_LENGTH_COLS, scale[:, None], 1.0)
-        col_scale[:, CF] = np.where(inv_time, 1.0, scale)
-        val = val * col_scale
+        if (scale != 1.0).any():
+            val[:, _LENGTH_COLS] *= scale[:, None]
+            val[:, CF] *= np.where(inv_time, 1.0, scale)
         present = ~np.isnan(val)
         is_move = np.isin(kind, _MOTION)
         home = kind == K_HOME

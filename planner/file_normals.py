@@ -13,7 +13,8 @@ import numpy as np
 from .normals import Normals
 from .toolpath import Toolpath
 
-_VERTICAL_COS = np.cos(np.radians(1e-3))   # a layer is planar when every direction is this close to up
+# a layer is planar when every direction in it is this close to up
+_VERTICAL_COS = np.cos(np.radians(1e-3))
 
 
 def normals_from_file(tp: Toolpath, estimate: Callable[[Toolpath], Normals]) -> Normals:

@@ -22,7 +22,8 @@ Choices a user may need to know:
   or "wipe" when they move in XY while retracting.
 - Z drops (a known bug of the non-planar Slic3r fork: a move inside the print goes to the bed,
   below min(0.15 mm, half the lowest layer's Z), while its layer's median extrusion Z is more than
-  1 mm up; at most 4 such rows in a row, the moves around them up in the layer; 3-axis files) are reported in Toolpath.warnings with their lines and left as they are; with
+  1 mm up; at most 4 such rows in a row, the moves around them up in the layer; 3-axis files)
+  are reported in Toolpath.warnings with their lines and left as they are; with
   fix_z_drops=True their Z is set to the layer's median extrusion Z and the warning says so.
 - Lines end at LF, CRLF or a lone CR (classic Mac files), as for the firmware. UTF-8 (with or
   without a byte-order mark) and UTF-16/32 with a byte-order mark are read; files that are
@@ -1034,8 +1035,8 @@ def _z_drops(z: np.ndarray, layer: np.ndarray, extrude: np.ndarray):
 
     A row is dropped when its Z is below min(_BED_MM, half the lowest layer's median Z), more
     than _DROP_LAYER_MM below its layer's median extrusion Z, and isolated (in a stretch of at
-    most _DROP_MAX_ROWS such rows, the moves before and after it up in the layer). Returns (dropped rows, reference Z
-    per row = median extrusion Z of the row's layer)."""
+    most _DROP_MAX_ROWS such rows, the moves before and after it up in the layer). Returns
+    (dropped rows, reference Z per row = median extrusion Z of the row's layer)."""
     zref = np.full(z.size, np.nan)
     sel = extrude & (layer >= 0)
     if not sel.any():

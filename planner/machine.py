@@ -79,7 +79,8 @@ def _rotations(axis: Axis, angle_deg: np.ndarray) -> np.ndarray:
     return c * np.eye(3) + s * k + (1.0 - c) * np.outer(d, d)
 
 
-def _chain(axes: tuple[Axis, ...], angles_deg: np.ndarray, on: str) -> tuple[np.ndarray, np.ndarray]:
+def _chain(axes: tuple[Axis, ...], angles_deg: np.ndarray,
+           on: str) -> tuple[np.ndarray, np.ndarray]:
     """T_1(a_1) T_2(a_2) ... over the axes mounted `on` table or head: rotations (N, 3, 3) and
     translations (N, 3); each T_k turns about its line through point_mm."""
     a = np.atleast_2d(np.asarray(angles_deg, float))

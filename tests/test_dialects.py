@@ -164,7 +164,7 @@ def test_a_layer_that_starts_at_the_bed_is_not_the_fork_z_drop(tmp_path):
     assert rows.size == 1
 
 
-# ---- the public samples ----------------------------------------------------------------------------
+# ---- the public samples -------------------------------------------------------------------
 
 def test_public_five_axis_files_are_refused_without_machine(capsys):
     for name, line, axes in (("s4_pi_side_paint_BC_G93.gcode", 7, "B, C"),

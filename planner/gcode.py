@@ -70,6 +70,7 @@ BLOCK_BYTES = 8 << 20      # bytes read per block (whole lines)
 _MOVE_EPS_MM = 1e-6        # a move shorter than this does not move
 _E_EPS_MM = 1e-9           # an E step below this is no step
 ROT_STEP_DEG = 1.0         # largest rotary turn of one piece of a split 5-axis extrusion move
+_WIDE_TURN_DEG = 90.0      # an extrusion move that turns more than this gets a warning
 
 # ---- command table -----------------------------------------------------------------------------
 
@@ -286,6 +287,7 @@ class _Reader:
         self._text_id: dict[bytes, int] = {}
         self.blank = True
         self.macros: dict[str, list[int]] = {}     # macro name -> [count, first line]
+        self.notes: list[str] = []                 # warnings found while converting
 
     def error(self, message: str, line: int | None) -> InputError:
         return InputError(message, self.source, line)
@@ -755,6 +757,7 @@ class _Reader:
                         f"all, first at line {int(self.dwell_line[0])}) recorded; the timed plan "
                         f"does not wait for them yet")
         warn.extend(self._macro_warnings())
+        warn.extend(self.notes)
         if self.machine is not None and not rot_cols:
             warn.append(f"machine '{self.machine.name}' given, but the file has no rotary words "
                         f"({', '.join(self.machine.letters)}): read as a 3-axis file")
@@ -811,6 +814,14 @@ class _Reader:
         together in straight lines, so the tip's path relative to the part curves where a rotary
         axis turns: extrusion moves are cut into pieces that turn at most ROT_STEP_DEG each."""
         turn = np.abs(np.diff(ang, axis=0, prepend=ang[:1])).max(axis=1)
+        wide = np.flatnonzero((e > 0) & (turn > _WIDE_TURN_DEG))
+        if wide.size:
+            # the file's own way of printing (S4_Slicer swings C through the centre), but a user
+            # should know why such beads come out long and fast
+            self.notes.append(f"{wide.size} extrusion moves turn a rotary axis more than "
+                              f"{_WIDE_TURN_DEG:g} deg (up to {turn[wide].max():.0f} deg, first at "
+                              f"line {int(line[wide[0]])}): printed along the arc that turn "
+                              f"sweeps relative to the part")
         counts = np.where(e > 0, np.ceil(turn / ROT_STEP_DEG), 1).clip(1, 10_000).astype(np.int64)
         if (counts > 1).any():
             src = np.repeat(np.arange(counts.size), counts)

@@ -189,6 +189,9 @@ def test_public_s4_file_plans_with_its_machine(tmp_path):
     assert 45 < tilt.max() < 60
     # the pi is about 50 mm across, centred on the turntable axis
     assert np.all(np.abs(tp.xyz_mm[ext, :2]) < 30)
+    # S4 swings C through the centre while extruding: said, with the first such line
+    assert any("turn a rotary axis more than 90 deg" in w and "line 260" in w
+               for w in tp.warnings)
     out = tmp_path / "s4"
     assert main(["-q", "plan", str(path), "--machine", "s4_core_r_theta", "-o", str(out),
                  "--no-rapid"]) == 0

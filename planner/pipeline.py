@@ -6,7 +6,7 @@ atomically in one go. The CLI and notebooks call these; each stage stays usable 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -16,6 +16,8 @@ from . import kinematics as kin
 from .atomic import StagedOutputs
 from .cell import Cell, load_cell
 from .errors import InfeasiblePlan, InputError
+from .file_normals import normals_from_file
+from .machine import load_machine
 from .gcode import read_gcode, z_drops
 from .normals import NormalOptions, Normals, estimate_normals
 from .orient import OrientOptions, OrientReport, plan_orientation
@@ -56,6 +58,7 @@ class PlanOptions:
     extruder: str = "ao"                # ao | triggspeed | do | none
     rapid: bool = True                  # write the RAPID program (feasible plans only)
     fix_z_drops: bool = False           # repair the fork's Z-drop bug while reading
+    machine: str | None = None          # 5-axis machine (name in models/machines or TOML path)
 
     def validate(self) -> None:
         self.orient.validate()
@@ -150,6 +153,27 @@ def _refuse_z_drops(tp: Toolpath, gcode) -> None:
                          f"them to their layer's Z", str(gcode), int(tp.line[r]))
 
 
+def plan_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(),
+                 progress: Progress = None) -> Normals:
+    """The file's own tool directions where it gives them (5-axis, I J K), else estimated."""
+    if tp.tool_dir is None:
+        return estimate_normals(tp, opts, progress=progress)
+    return normals_from_file(tp, lambda t: estimate_normals(t, opts, progress=progress))
+
+
+def _note_steep_file_directions(nr: Normals, max_tilt_deg: float) -> Normals:
+    """The file's directions are what its printer did; a robot plan keeps to the tilt cone, so
+    say where that changes the nozzle's direction."""
+    tilt = np.degrees(np.arccos(np.clip(nr.normal[:, 2], -1.0, 1.0)))
+    steep = tilt > max_tilt_deg + 1e-9
+    if not steep.any():
+        return nr
+    msg = (f"tool directions: {int(steep.sum()):,} of {tilt.size:,} points tilt more than "
+           f"--max-tilt {max_tilt_deg:g} deg in the file (up to {tilt.max():.1f} deg): the plan "
+           f"holds them to the tilt cone")
+    return replace(nr, warnings=tuple(nr.warnings) + (msg,))
+
+
 def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
                progress_for: ProgressFactory = None) -> PlanResult:
     """Run every stage; an infeasible orientation stops before timing (no exception)."""
@@ -162,13 +186,16 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     stage_s["cell"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    tp = read_gcode(gcode, progress=bar("read"), fix_z_drops=opts.fix_z_drops)
+    machine = load_machine(opts.machine) if opts.machine else None
+    tp = read_gcode(gcode, progress=bar("read"), fix_z_drops=opts.fix_z_drops, machine=machine)
     stage_s["read"] = time.perf_counter() - t
     _refuse_z_drops(tp, gcode)
 
     t = time.perf_counter()
-    nr = estimate_normals(tp, opts.normals, progress=bar("normals"))
+    nr = plan_normals(tp, opts.normals, progress=bar("normals"))
     stage_s["normals"] = time.perf_counter() - t
+    if tp.tool_dir is not None:
+        nr = _note_steep_file_directions(nr, opts.orient.max_tilt_deg)
 
     t = time.perf_counter()
     traj, orep = plan_orientation(tp, nr, cell, opts.orient, progress=bar("orient"))
@@ -245,6 +272,10 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
     metrics = {"normal_corrections": int(res.normals.corrected),
                "layers": int(res.toolpath.n_layers), "runs": int(res.toolpath.n_runs),
                "orient": orient}
+    dwell = res.toolpath.dwell_s
+    if dwell is not None:
+        # G4 waits the G-code asks for; the timed plan (cycle_time_s) does not include them yet
+        metrics["dwells"] = {"rows": int(np.count_nonzero(dwell)), "total_s": float(dwell.sum())}
     dips = None
     if res.timing is not None:
         tr = res.timing

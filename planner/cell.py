@@ -54,6 +54,7 @@ class Cell:
     description: str = ""
     path: str | None = None
     signals: dict = field(default_factory=dict)   # every name of the [signals] table
+    rapid: dict = field(default_factory=dict)     # [rapid]: ao_scale, lags, load folder
 
     @property
     def vel_rad_s(self) -> np.ndarray:
@@ -232,7 +233,7 @@ def load_cell(name_or_path: str | None = None, *, robot: str | None = None,
     and `tool` replace the file's robot / tool (names or, for the tool, a path)."""
     doc = _read(_CELLS_PACKAGE, "cell", name_or_path or DEFAULT_CELL)
     doc.check_keys(None, {"name", "description", "robot", "tool", "base", "wobj", "motion",
-                          "signals"})
+                          "signals", "rapid"})
     name = doc.get(None, "name", str, default=Path(doc.path).stem)
     robot_name = doc.get(None, "robot", str, required=True)
     base_dir = Path(doc.path).parent
@@ -279,13 +280,42 @@ def load_cell(name_or_path: str | None = None, *, robot: str | None = None,
         if k not in signals:
             raise doc.error(f"missing signal '{k}' in [signals]", "signals")
 
+    rapid = _rapid_settings(doc)
     for a in (base, wobj, acc):
         a.setflags(write=False)
     return Cell(name=name, robot=rob, base=base, wobj=wobj, tool=tl, vel_scale=vel_scale,
                 acc_rad_s2=acc, extruder_ao=signals["extruder_ao"],
                 extruder_do=signals["extruder_do"],
                 description=doc.get(None, "description", str, default=""), path=doc.path,
-                signals=dict(signals))
+                signals=dict(signals), rapid=rapid)
+
+
+# what the RAPID export reads from [rapid], with its defaults
+RAPID_SETTINGS = {"ao_scale": 1.0,      # analog value per filament mm/s
+                  "scale_lag_s": 0.0,   # TriggSpeed ScaleLag: the extruder's delay behind the signal
+                  "dip_lag_s": 0.0,     # TriggSpeed \DipLag: earlier output at decelerations
+                  "load_dir": "HOME:"}  # controller folder the part modules are copied to
+
+
+def _rapid_settings(doc: _Doc) -> dict:
+    if "rapid" not in doc.data:
+        return dict(RAPID_SETTINGS)
+    doc.check_keys("rapid", set(RAPID_SETTINGS))
+    out = {}
+    for k, default in RAPID_SETTINGS.items():
+        if isinstance(default, str):
+            v = doc.get("rapid", k, str, default=default)
+            if not v.strip() or any(not 32 <= ord(c) < 127 for c in v) or '"' in v:
+                raise doc.error(f"{k} must be a printable controller path without quotes, "
+                                f"not {v!r}", "rapid", k)
+        else:
+            v = float(doc.get("rapid", k, (int, float), default=default))
+            low_ok = v > 0 if k == "ao_scale" else v >= 0
+            if not (low_ok and np.isfinite(v)):
+                raise doc.error(f"{k} must be {'positive' if k == 'ao_scale' else '>= 0'}, "
+                                f"not {v}", "rapid", k)
+        out[k] = v
+    return out
 
 
 # ---- tool orientations and reach ---------------------------------------------------------------

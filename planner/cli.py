@@ -343,6 +343,15 @@ def _add_plan(sub) -> None:
                    help="TCP acceleration along the path (default 2000)")
     t.add_argument("--lift", type=float, default=2.0, metavar="MM",
                    help="travel clearance above the printed part nearby (default 2)")
+    d = p.add_argument_group("point reduction (before timing)")
+    d.add_argument("--path-tol", type=float, default=0.02, metavar="MM",
+                   help="merge targets whose points stay this close to the merged move "
+                        "(default 0.02)")
+    d.add_argument("--orient-tol", type=float, default=0.2, metavar="DEG",
+                   help="... and whose tool orientation stays this close (default 0.2)")
+    d.add_argument("--min-move-ms", type=float, default=20.0, metavar="MS",
+                   help="no move shorter than this at its feed, except at a run end (default 20)")
+    d.add_argument("--no-reduce", action="store_true", help="keep every G-code point as a target")
     r = p.add_argument_group("output")
     r.add_argument("--max-lines", type=int, default=20000,
                    help="RAPID lines per module before the program is split (default 20000)")
@@ -361,7 +370,10 @@ def _add_plan(sub) -> None:
 def _run_plan(args, console: Console) -> int:
     from .orient import OrientOptions
     from .pipeline import PlanOptions, plan_gcode, write_outputs
+    from .reduce import ReduceOptions
     opts = PlanOptions(
+        reduce=ReduceOptions(path_tol_mm=args.path_tol, orient_tol_deg=args.orient_tol,
+                             min_move_ms=args.min_move_ms, enabled=not args.no_reduce),
         orient=OrientOptions(max_tilt_deg=args.max_tilt, joint_margin_deg=args.joint_margin,
                              wrist_margin_deg=args.wrist_margin, smooth_mm=args.smooth,
                              curve_mm=args.smooth_turn,

@@ -20,6 +20,7 @@ from .gcode import read_gcode, z_drops
 from .normals import NormalOptions, Normals, estimate_normals
 from .orient import OrientOptions, OrientReport, plan_orientation
 from .progress import Progress
+from .reduce import ReduceOptions, ReduceReport, reduce_points
 from .timing import TimingLimits, TimingReport, TravelSpec, time_trajectory
 from .toolpath import Toolpath
 from .trajectory import Trajectory
@@ -52,9 +53,11 @@ class PlanOptions:
     extruder: str = "ao"                # ao | triggspeed | do | none
     rapid: bool = True                  # write the RAPID program (feasible plans only)
     fix_z_drops: bool = False           # repair the fork's Z-drop bug while reading
+    reduce: ReduceOptions = ReduceOptions()  # point reduction between orientation and timing
 
     def validate(self) -> None:
         self.orient.validate()
+        self.reduce.validate()
         if self.extruder not in EXTRUDERS:
             raise InputError(f"--extruder must be one of {', '.join(EXTRUDERS)}")
         # `not 0 < x < inf` also refuses NaN, which every comparison lets through
@@ -86,6 +89,8 @@ class PlanResult:
     timing: TimingReport | None
     stage_s: dict = field(default_factory=dict)
     travel_problem: str | None = None   # why a travel between runs cannot be planned
+    reduction: ReduceReport | None = None
+    rapid_warnings: list = field(default_factory=list)  # what the RAPID export could not make safe
 
     @property
     def feasible(self) -> bool:
@@ -94,6 +99,7 @@ class PlanResult:
     @property
     def warnings(self) -> list[str]:
         extra = [f"travel: {self.travel_problem}"] if self.travel_problem else []
+        extra += [f"rapid: {w}" for w in self.rapid_warnings]
         return list(self.toolpath.warnings) + list(self.normals.warnings) + extra
 
 
@@ -122,8 +128,12 @@ def timing_setup(cell: Cell, opts: PlanOptions = PlanOptions()) -> tuple[TimingL
         vel_scale=cell.vel_scale if opts.vel_scale is None else opts.vel_scale,
         feed_override_m_s=None if opts.speed_mm_s is None else opts.speed_mm_s * 1e-3,
         corner_path_speed=opts.corner_speed == "path")
+    # travel samples no closer than the shortest move at the travel speed cap
+    min_move_s = opts.reduce.min_move_ms * 1e-3 if opts.reduce.enabled else 0.0
+    step_m = max(TravelSpec.travel_step_m, TravelSpec.travel_speed_m_s * min_move_s)
     travel = TravelSpec(ik=lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
-                        fk=lambda q: tcp_fk(cell, q), clearance_m=opts.lift_mm * 1e-3)
+                        fk=lambda q: tcp_fk(cell, q), clearance_m=opts.lift_mm * 1e-3,
+                        travel_step_m=step_m, min_move_s=min_move_s)
     return limits, travel
 
 
@@ -167,7 +177,11 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
 
     timing = None
     travel_problem = None
+    reduction = None
     if orep.unreachable_count == 0:
+        t = time.perf_counter()
+        traj, reduction = reduce_points(traj, opts.reduce)
+        stage_s["reduce"] = time.perf_counter() - t
         t = time.perf_counter()
         limits, travel = timing_setup(cell, opts)
         try:
@@ -185,7 +199,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
         stage_s["timing"] = time.perf_counter() - t
     return PlanResult(gcode=Path(gcode), options=opts, toolpath=tp, normals=nr, cell=cell,
                       trajectory=traj, orient=orep, timing=timing, stage_s=stage_s,
-                      travel_problem=travel_problem)
+                      travel_problem=travel_problem, reduction=reduction)
 
 
 # ---- outputs -----------------------------------------------------------------------------------
@@ -221,6 +235,7 @@ def _limits(res: PlanResult) -> dict:
 
 def build_plan_report(res: PlanResult, deterministic: bool = True):
     """The report dict and the arrays the HTML plots."""
+    from .reduce import move_rate_stats
     from .report import ReportArrays, build_report
     traj = res.trajectory
     rob = res.cell.robot
@@ -240,6 +255,7 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
         tr = res.timing
         metrics["timing"] = tr.summary()
         metrics["cycle_time_s"] = tr.cycle_s
+        metrics["moves"] = move_rate_stats(traj)
         # the timing stage knows the speed along every segment (its grid), not only the segment
         # mean, so its figure replaces the per-segment estimate measured from the rows
         metrics["tcp_speed_error"] = {
@@ -260,6 +276,8 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
         dips = res.timing.dips.records(limit=1000)
         for d in dips:  # rows of the timed trajectory -> G-code lines, which a user can open
             d["gcode_line"] = int(line[d["start_row"]])
+    if res.reduction is not None:
+        metrics["reduction"] = res.reduction.summary()
     stage_s = dict(res.stage_s)
     stage_s.update({f"orient.{k}": v for k, v in res.orient.stage_s.items()})
     report = build_report(

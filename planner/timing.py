@@ -149,6 +149,9 @@ class TravelSpec:
     chain_max_dq_rad: float = np.radians(5.0)  # largest joint change across a chained travel
     chain_path_tol_m: float = 0.1e-3   # joint-interpolated midpoint this close to the straight line
     chain_speed_m_s: float = 0.2       # cap on the G-code travel feed on a chained travel
+    # shortest move the controller is given: a chained travel's feed is capped so that it lasts
+    # at least this long (a 0.5 mm hop at 200 mm/s would be a 2.5 ms instruction); 0: no cap
+    min_move_s: float = 0.0
     # the program starts straight above its first point and ends straight above its last, this
     # high (halved where the IK has no path, down to 5 mm, else skipped); 0 turns it off
     approach_m: float = 50.0e-3
@@ -1699,6 +1702,9 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
         rows0, run0, _ = _run_rows(firsts, lasts)
         cand = _chain_candidates(traj, lasts[:-1], firsts[1:] - 1, travel)
         cand, chain_feed = _chain_joints(traj, lasts[:-1], firsts[1:] - 1, cand, travel, limits)
+        if travel.min_move_s > 0:
+            hop = np.linalg.norm(traj.xyz_m[firsts[1:] - 1] - traj.xyz_m[lasts[:-1]], axis=1)
+            chain_feed = np.minimum(chain_feed, hop / travel.min_move_s)
         z_all, direct_all, chain = _travel_heights(traj.xyz_m, rows0, run0, cand, travel,
                                                    normal=np.asarray(traj.normal, float)[rows0])
         chain_feed = np.where(chain, chain_feed, 0.0)

@@ -1,0 +1,65 @@
+"""Point reduction on every sample G-code: targets, move rate, deviation, modules, cycle time
+against the same plan without reduction. Prints a markdown table.
+
+    python experiments/reduce_files.py [--data DIR] [--max-lines N]
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+from planner import kinematics as kin
+from planner.errors import InputError
+from planner.pipeline import PlanOptions, plan_gcode, rapid_cell
+from planner.rapid import render_rapid
+from planner.reduce import ReduceOptions, move_rate_stats
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "gcode"
+
+
+def _plan(f: Path, opts: PlanOptions):
+    try:
+        return plan_gcode(f, opts), ""
+    except InputError:  # the quirks file: planned repaired, as in sample_files.py
+        return plan_gcode(f, replace(opts, fix_z_drops=True)), " (--fix-z-drops)"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--max-lines", type=int, default=20000)
+    a = ap.parse_args()
+    files = sorted(a.data.rglob("*.gcode"))
+    if not files:
+        raise SystemExit(f"no G-code under {a.data}")
+    print("| file | targets before / after | moves/s p50 / p99 / max (before p99) | shortest move ms "
+          "| max deviation mm / deg | short moves slowed | modules | cycle s before -> after | "
+          "change | RAPID warnings |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for f in files:
+        base, tag = _plan(f, PlanOptions(reduce=ReduceOptions(enabled=False)))
+        res, _ = _plan(f, PlanOptions())
+        if res.timing is None or base.timing is None:
+            print(f"| {f.relative_to(a.data)}{tag} | infeasible |" + " |" * 8)
+            continue
+        rep = res.reduction
+        mv = move_rate_stats(res.trajectory)["all"]
+        mv0 = move_rate_stats(base.trajectory)["all"]
+        notes: list[str] = []
+        traj = res.trajectory
+        files_out = render_rapid(f.stem, traj, rapid_cell(res.cell),
+                                 kin.confdata(res.cell.robot, traj.q_rad), max_lines=a.max_lines,
+                                 notes=notes)
+        modules = len(files_out) - (1 if len(files_out) > 1 else 0)
+        c0, c1 = base.timing.cycle_s, res.timing.cycle_s
+        print(f"| {f.relative_to(a.data)}{tag} | {rep.targets_before:,} / {rep.targets_after:,} | "
+              f"{mv['moves_per_s_p50']:.1f} / {mv['moves_per_s_p99']:.1f} / "
+              f"{mv['moves_per_s_max']:.1f} ({mv0['moves_per_s_p99']:.1f}) | "
+              f"{mv['shortest_move_ms']:.1f} | {rep.max_path_dev_mm:.4f} / "
+              f"{rep.max_orient_dev_deg:.3f} | {rep.short_moves_slowed:,} | {modules} | "
+              f"{c0:.1f} -> {c1:.1f} | {100 * (c1 / c0 - 1):+.2f} % | {len(notes)} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

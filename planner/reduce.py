@@ -1,0 +1,316 @@
+"""Point reduction: fewer, longer moves where the path allows, before timing.
+
+A controller executes a few dozen moves per second at best (each `MoveL` / `TriggL` is planned
+through its look-ahead); sliced curves arrive as hundreds of 0.1 mm segments that the robot
+would have to take at 60+ moves per second. This stage drops interior targets of the extrusion
+runs in two steps, both vectorised over all runs (each pass costs one sweep over the rows; the
+number of passes grows with the logarithm of the longest merge):
+
+1. within tolerance: a target goes where the straight move between its kept neighbours stays
+   within `path_tol_mm` of every dropped point, the tool axis of the orientation the controller
+   interpolates along that move (slerp by the fraction of the move) within `orient_tol_deg` of
+   each dropped point's (the spin about the round nozzle does not shape the bead),
+   and every dropped segment's filament per mm within `rate_tol` of the merged move's (which
+   carries the run's filament exactly). Feeds must agree within `rate_tol` too.
+2. no move shorter than `min_move_s` at its feed, except a move that touches a run's end (its
+   start point or last target, which are never dropped): of a short move's two interior end
+   points the one whose removal deviates less is dropped. This step may exceed the tolerance
+   (a 0.04 mm seam step at a corner has nowhere else to go); its largest deviation is reported
+   on its own.
+
+Only interior targets of a run go: a run's start point, its last target, rows where the layer,
+the IK branch or the reachability changes stay. Kept rows keep their orient-stage pose and joints
+unchanged (FK(q) = pose stays exact); the merged moves get the run's filament per mm of the
+merged move and the slowest feed of the moves they replace.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .errors import InputError
+from .trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class ReduceOptions:
+    path_tol_mm: float = 0.02      # largest distance of a dropped point from the merged move
+    orient_tol_deg: float = 0.2    # largest orientation change of a dropped point
+    rate_tol: float = 0.01         # relative change of filament per mm (and of the feed)
+    min_move_ms: float = 20.0      # shortest move at its feed (run ends excepted)
+    enabled: bool = True
+
+    def validate(self) -> None:
+        for name, flag in (("path_tol_mm", "--path-tol"), ("orient_tol_deg", "--orient-tol"),
+                           ("rate_tol", "rate tolerance"), ("min_move_ms", "--min-move-ms")):
+            v = getattr(self, name)
+            if not 0 <= v < np.inf:
+                raise InputError(f"{flag} must be a number >= 0, not {v}")
+
+
+@dataclass(frozen=True)
+class ReduceReport:
+    targets_before: int
+    targets_after: int
+    dropped_tolerance: int         # targets merged within the tolerances
+    dropped_short: int             # targets of short moves dropped within the tolerances
+    max_path_dev_mm: float         # largest deviation, tolerance step
+    max_orient_dev_deg: float
+    max_rate_dev: float            # relative, filament per mm
+    short_moves_slowed: int        # short moves kept, with a feed that makes them last the minimum
+
+    def summary(self) -> dict:
+        return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+
+
+def _interior(traj: Trajectory) -> np.ndarray:
+    """Rows that may be dropped: inside a run, with the next row in the same run and layer."""
+    ext = np.asarray(traj.extrude, bool)
+    run = np.asarray(traj.run)
+    same = np.zeros(len(traj), bool)
+    same[:-1] = (ext[1:] & ext[:-1] & (run[1:] == run[:-1])
+                 & (np.asarray(traj.layer)[1:] == np.asarray(traj.layer)[:-1])
+                 & (np.asarray(traj.branch)[1:] == np.asarray(traj.branch)[:-1]))
+    ok = np.asarray(traj.unreachable) == 0
+    same &= ok & np.append(ok[1:], False)
+    # the row before must be in the run too (or be its start point): always true for ext rows
+    return same
+
+
+def _spans(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows strictly between a and b for every pair (b - a >= 2), the pair each belongs to, and
+    where each pair's rows start."""
+    cnt = b - a - 1
+    owner = np.repeat(np.arange(a.size), cnt)
+    start = np.cumsum(cnt) - cnt
+    rows = np.arange(owner.size) - start[owner] + a[owner] + 1
+    return rows, owner, start
+
+
+def _tool_z(q: np.ndarray) -> np.ndarray:
+    """Tool z axes of unit quaternions (w, x, y, z)."""
+    w, x, y, z = q.T
+    return np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
+
+
+def _axis_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Angle between the tool axes of two orientations: the spin about a round nozzle does not
+    change the print (the orient stage keeps it smooth, and kept targets keep theirs)."""
+    d = np.einsum("ij,ij->i", _tool_z(q1), _tool_z(q2))
+    return np.arccos(np.clip(d, -1.0, 1.0))
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:
+    d = np.einsum("ij,ij->i", q0, q1)
+    q1 = np.where(d[:, None] < 0, -q1, q1)
+    d = np.abs(d)
+    th = np.arccos(np.clip(d, -1.0, 1.0))
+    s = np.sin(th)
+    small = s < 1e-9
+    w0 = np.where(small, 1.0 - f, np.sin((1.0 - f) * th) / np.where(small, 1.0, s))
+    w1 = np.where(small, f, np.sin(f * th) / np.where(small, 1.0, s))
+    q = w0[:, None] * q0 + w1[:, None] * q1
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+class _Path:
+    """Arrays of the input rows the deviation tests read."""
+
+    def __init__(self, traj: Trajectory):
+        self.xyz = np.asarray(traj.xyz_m, float)
+        q = np.asarray(traj.quat_wxyz, float)
+        self.quat = q / np.linalg.norm(q, axis=1, keepdims=True)
+        seg = np.zeros(len(traj))
+        seg[1:] = np.linalg.norm(np.diff(self.xyz, axis=0), axis=1)
+        self.seg = seg
+        self.e_per_m = np.where(np.asarray(traj.extrude, bool),
+                                np.asarray(traj.e_per_m, float), 0.0)
+        self.e_per_m = np.where(np.isfinite(self.e_per_m), self.e_per_m, 0.0)
+        self.feed = np.asarray(traj.feed_m_s, float)
+        self.cum_e = np.cumsum(self.e_per_m * seg)
+
+    def deviation(self, a: np.ndarray, b: np.ndarray):
+        """Per pair (a, b) of kept rows: largest path distance (m), orientation angle (rad) and
+        relative filament-per-mm change of the rows between them against the move a -> b, and
+        the feed spread."""
+        if a.size == 0:
+            return (np.zeros(0),) * 4
+        rows, owner, start = _spans(a, b)
+        pa, pb = self.xyz[a[owner]], self.xyz[b[owner]]
+        d = pb - pa
+        dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-30)
+        f = np.clip(np.einsum("ij,ij->i", self.xyz[rows] - pa, d) / dd, 0.0, 1.0)
+        dist = np.linalg.norm(self.xyz[rows] - (pa + f[:, None] * d), axis=1)
+        ang = _axis_angle(self.quat[rows], _slerp(self.quat[a[owner]], self.quat[b[owner]], f))
+        path = np.maximum.reduceat(dist, start)
+        ori = np.maximum.reduceat(ang, start)
+        # filament per mm of every replaced segment (rows a+1..b) against the merged move's
+        chord = np.linalg.norm(self.xyz[b] - self.xyz[a], axis=1)
+        merged = (self.cum_e[b] - self.cum_e[a]) / np.maximum(chord, 1e-12)
+        seg_rows, seg_owner, seg_start = _spans(a, b + 1)
+        e = self.e_per_m[seg_rows]
+        rel = np.abs(e - merged[seg_owner]) / np.maximum(np.abs(merged[seg_owner]), 1e-12)
+        rate = np.maximum.reduceat(rel, seg_start)
+        fmax = np.maximum.reduceat(self.feed[seg_rows], seg_start)
+        fmin = np.minimum.reduceat(self.feed[seg_rows], seg_start)
+        spread = fmax / np.maximum(fmin, 1e-12) - 1.0
+        return path, ori, rate, spread
+
+
+def _neighbours(keep: np.ndarray):
+    """Kept rows, and for each its previous and next kept row (-1 at the ends)."""
+    idx = np.flatnonzero(keep)
+    prv = np.concatenate(([-1], idx[:-1]))
+    nxt = np.concatenate((idx[1:], [-1]))
+    return idx, prv, nxt
+
+
+def _tolerance_passes(p: _Path, keep: np.ndarray, interior: np.ndarray, opts: ReduceOptions):
+    path_tol = opts.path_tol_mm * 1e-3
+    ori_tol = np.radians(opts.orient_tol_deg)
+    max_path = max_ori = max_rate = 0.0
+    parity = 0
+    idle = 0
+    while idle < 2:
+        idx, prv, nxt = _neighbours(keep)
+        pos = np.arange(idx.size)
+        # every other candidate, so that no two neighbouring targets go in one pass and each
+        # dropped target's span holds only rows this pass measures against its own chord
+        cand = interior[idx] & (prv >= 0) & (nxt >= 0) & (pos % 2 == parity)
+        c = np.flatnonzero(cand)
+        parity ^= 1
+        if c.size == 0:
+            idle += 1
+            continue
+        a, b = prv[c], nxt[c]
+        path, ori, rate, spread = p.deviation(a, b)
+        ok = (path <= path_tol) & (ori <= ori_tol) & (rate <= opts.rate_tol) & \
+             (spread <= opts.rate_tol)
+        if not ok.any():
+            idle += 1
+            continue
+        idle = 0
+        keep[idx[c[ok]]] = False
+        max_path = max(max_path, float(path[ok].max()))
+        max_ori = max(max_ori, float(ori[ok].max()))
+        max_rate = max(max_rate, float(rate[ok].max()))
+    return max_path, max_ori, max_rate
+
+
+def _short_passes(p: _Path, keep: np.ndarray, interior: np.ndarray, opts: ReduceOptions):
+    """Drop an end of a short move where that stays within the tolerances; returns the count."""
+    min_s = opts.min_move_ms * 1e-3
+    path_tol = opts.path_tol_mm * 1e-3
+    ori_tol = np.radians(opts.orient_tol_deg)
+    max_path = max_ori = 0.0
+    dropped = 0
+    parity = 0
+    idle = 0
+    while idle < 2 and min_s > 0:
+        idx, prv, nxt = _neighbours(keep)
+        length = np.zeros(idx.size)
+        length[1:] = np.linalg.norm(p.xyz[idx[1:]] - p.xyz[idx[:-1]], axis=1)
+        short = np.zeros(idx.size, bool)
+        short[1:] = length[1:] < p.feed[idx[1:]] * min_s
+        # a short move between two interior targets (kept positions m-1, m)
+        m = np.flatnonzero(short & interior[idx] & np.insert(interior[idx[:-1]], 0, False)
+                           & (prv >= 0) & (nxt >= 0))
+        m = m[(m >= 2) & ((m % 2) == parity)]
+        parity ^= 1
+        # moves closer than three kept positions may share a row they would both drop or merge
+        # across: of each chain of such moves take every other one
+        brk = np.flatnonzero(np.diff(m) >= 3) + 1
+        first_of = np.zeros(m.size, np.int64)
+        first_of[brk] = brk
+        first_of = np.maximum.accumulate(first_of)
+        m = m[(np.arange(m.size) - first_of) % 2 == 0]
+        if m.size == 0:
+            idle += 1
+            continue
+        # drop the move's start (merged move m-2 -> m) or its end (m-1 -> m+1)
+        d1p, d1o, r1, f1 = p.deviation(idx[m - 2], idx[m])
+        d2p, d2o, r2, f2 = p.deviation(idx[m - 1], idx[m + 1])
+        ok1 = (d1p <= path_tol) & (d1o <= ori_tol) & (r1 <= opts.rate_tol) & (f1 <= opts.rate_tol)
+        ok2 = (d2p <= path_tol) & (d2o <= ori_tol) & (r2 <= opts.rate_tol) & (f2 <= opts.rate_tol)
+        first = ok1 & (~ok2 | (d1p <= d2p))
+        sel = ok1 | ok2
+        if not sel.any():
+            idle += 1
+            continue
+        idle = 0
+        keep[np.where(first, idx[m - 1], idx[m])[sel]] = False
+        dropped += int(sel.sum())
+        max_path = max(max_path, float(np.where(first, d1p, d2p)[sel].max()))
+        max_ori = max(max_ori, float(np.where(first, d1o, d2o)[sel].max()))
+    return dropped, max_path, max_ori
+
+
+def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
+                  ) -> tuple[Trajectory, ReduceReport]:
+    """The orient stage's trajectory with interior run targets merged (see the module notes)."""
+    opts.validate()
+    M = len(traj)
+    ext = np.asarray(traj.extrude, bool)
+    keep = np.ones(M, bool)
+    p = _Path(traj)
+    interior = _interior(traj) if opts.enabled else np.zeros(M, bool)
+    mp, mo, mr = _tolerance_passes(p, keep, interior, opts)
+    n_tol = int(M - keep.sum())
+    n_short, sp, so = _short_passes(p, keep, interior, opts) if opts.enabled else (0, 0.0, 0.0)
+
+    idx = np.flatnonzero(keep)
+    fields = {}
+    for name in ("xyz_m", "quat_wxyz", "normal", "tilt_deg", "q_rad", "extrude", "layer", "run",
+                 "feed_m_s", "e_per_m", "source_row", "branch", "unreachable"):
+        fields[name] = np.asarray(getattr(traj, name))[idx].copy()
+    # merged moves: the filament of the segments they replace over their own length, at the
+    # slowest of those segments' feeds (never faster than the G-code asks)
+    a, b = idx[:-1], idx[1:]
+    merged = np.flatnonzero(b - a > 1)
+    if merged.size:
+        aa, bb = a[merged], b[merged]
+        chord = np.linalg.norm(p.xyz[bb] - p.xyz[aa], axis=1)
+        fields["e_per_m"][merged + 1] = (p.cum_e[bb] - p.cum_e[aa]) / np.maximum(chord, 1e-12)
+        rows, _, start = _spans(aa, bb + 1)
+        fields["feed_m_s"][merged + 1] = np.minimum.reduceat(p.feed[rows], start)
+    # a short move that no merge within tolerance removes keeps its geometry and gets a feed
+    # it takes min_move_s at (TCP speed <= feed in the timing stage); the extrusion rate follows
+    # the real speed, so the bead stays right. These are mostly infill U-turns, where the robot
+    # slows down anyway
+    capped = 0
+    if opts.enabled and opts.min_move_ms > 0:
+        length = np.zeros(idx.size)
+        length[1:] = np.linalg.norm(np.diff(fields["xyz_m"], axis=0), axis=1)
+        cap = length / (opts.min_move_ms * 1e-3)
+        slow = fields["extrude"] & (cap < fields["feed_m_s"])
+        slow[0] = False
+        capped = int(slow.sum())
+        fields["feed_m_s"] = np.where(slow, cap, fields["feed_m_s"])
+    out = replace(traj, **fields)
+    rep = ReduceReport(
+        targets_before=M, targets_after=int(idx.size), dropped_tolerance=n_tol,
+        dropped_short=n_short, max_path_dev_mm=max(mp, sp) * 1e3,
+        max_orient_dev_deg=float(np.degrees(max(mo, so))), max_rate_dev=mr,
+        short_moves_slowed=capped)
+    return out, rep
+
+
+def move_rate_stats(traj: Trajectory) -> dict:
+    """Moves per second of a timed trajectory (one move per row after the first, rate = 1 / its
+    time): p50, p99, max, and the shortest move in ms; the same over extruding moves only."""
+    t = np.asarray(traj.t_s, float)
+    dt = np.diff(t)
+    ext = np.asarray(traj.extrude, bool)[1:]
+    out = {}
+    for key, sel in (("all", np.ones(dt.size, bool)), ("extruding", ext)):
+        d = dt[sel]
+        if d.size == 0:
+            continue
+        rate = 1.0 / np.maximum(d, 1e-9)
+        out[key] = {"moves": int(d.size),
+                    "moves_per_s_p50": round(float(np.percentile(rate, 50)), 3),
+                    "moves_per_s_p99": round(float(np.percentile(rate, 99)), 3),
+                    "moves_per_s_max": round(float(rate.max()), 3),
+                    "shortest_move_ms": round(float(d.min()) * 1e3, 4)}
+    return out

@@ -357,6 +357,9 @@ def _add_plan(sub) -> None:
                    help="RAPID lines per module before the program is split (default 20000)")
     r.add_argument("--extruder", choices=("ao", "triggspeed", "do", "none"), default="ao",
                    help="extruder control in RAPID (default ao)")
+    r.add_argument("--ao-step", type=float, default=0.01, metavar="FRACTION",
+                   help="a new extruder output value only where it changes by more than this "
+                        "(default 0.01)")
     r.add_argument("--no-rapid", action="store_true", help="write no RAPID program")
     r.add_argument("--timings", action="store_true",
                    help="record per-stage seconds in the report (the outputs then differ "
@@ -382,7 +385,8 @@ def _run_plan(args, console: Console) -> int:
         speed_mm_s=args.speed, speed_scale=args.speed_scale, vel_scale=args.vel_scale,
         tcp_acc_mm_s2=args.tcp_acc, acc_scale=args.acc_scale, corner_speed=args.corner_speed,
         lift_mm=args.lift, max_lines=args.max_lines,
-        extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops)
+        extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops,
+        ao_step=args.ao_step)
     gcode = Path(args.gcode)
     outdir = Path(args.output) if args.output else gcode.with_name(gcode.stem + "_nps")
     bars: list = []

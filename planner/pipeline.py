@@ -54,6 +54,7 @@ class PlanOptions:
     rapid: bool = True                  # write the RAPID program (feasible plans only)
     fix_z_drops: bool = False           # repair the fork's Z-drop bug while reading
     reduce: ReduceOptions = ReduceOptions()  # point reduction between orientation and timing
+    ao_step: float = 0.01               # RAPID: a new extruder value only past this relative change
 
     def validate(self) -> None:
         self.orient.validate()
@@ -71,6 +72,8 @@ class PlanOptions:
             raise InputError("--vel-scale must be in (0, 1]")
         if self.corner_speed not in CORNER_SPEEDS:
             raise InputError(f"--corner-speed must be one of {', '.join(CORNER_SPEEDS)}")
+        if not 0 <= self.ao_step < 1:
+            raise InputError(f"--ao-step must be a fraction in [0, 1), not {self.ao_step}")
         if self.max_lines < 100:
             raise InputError("--max-lines must be at least 100")
         if not 0 <= self.lift_mm < np.inf:
@@ -212,7 +215,8 @@ def rapid_cell(cell: Cell):
                      tool_mass_kg=cell.tool.mass_kg, tool_cog_mm=tuple(cell.tool.cog_m * 1e3),
                      wobj_mm=tuple(wobj[:3, 3] * 1e3),
                      wobj_quat_wxyz=tuple(kin.matrix_to_quat(wobj)),
-                     ao_signal=cell.extruder_ao, do_signal=cell.extruder_do)
+                     ao_signal=cell.extruder_ao, do_signal=cell.extruder_do,
+                     ao_scale=float(cell.rapid.get("ao_scale", 1.0)))
 
 
 def _limits(res: PlanResult) -> dict:
@@ -306,9 +310,15 @@ def write_outputs(res: PlanResult, outdir: str | Path, stem: str | None = None,
     if res.feasible and res.options.rapid:
         traj = res.trajectory
         conf = kin.confdata(res.cell.robot, traj.q_rad)
+        res.rapid_warnings.clear()
+        settings = res.cell.rapid
         rapid_files = render_rapid(stem, traj, rapid_cell(res.cell), conf,
                                    max_lines=res.options.max_lines,
-                                   extruder=res.options.extruder)
+                                   extruder=res.options.extruder, ao_step=res.options.ao_step,
+                                   load_dir=settings.get("load_dir", "HOME:"),
+                                   scale_lag_s=settings.get("scale_lag_s", 0.0),
+                                   dip_lag_s=settings.get("dip_lag_s", 0.0),
+                                   notes=res.rapid_warnings)
     res.stage_s["rapid"] = time.perf_counter() - t
     report, arrays = build_plan_report(res, deterministic)
     staged = StagedOutputs()

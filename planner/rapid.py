@@ -258,7 +258,7 @@ def render_rapid(stem: str, traj: Trajectory, cell: RapidCell, confdata: np.ndar
                  max_lines: int = 20000, extruder: str = "ao", zone: str = "z1",
                  travel_zone: str = "z5", start_speed: str = "v100", load_dir: str = "HOME:",
                  cartesian_travel: np.ndarray | None = None, scale_lag_s: float = 0.0,
-                 dip_lag_s: float = 0.0, notes: list[str] | None = None,
+                 dip_lag_s: float = 0.0, ao_step: float = 0.01, notes: list[str] | None = None,
                  progress: Progress = None) -> dict[str, str]:
     """The RAPID program for a timed trajectory as {file name: text}; pure, no disk access.
 
@@ -290,8 +290,9 @@ def render_rapid(stem: str, traj: Trajectory, cell: RapidCell, confdata: np.ndar
     do = _check_signal(cell.do_signal, "digital output") if extruder == "do" else ""
     names = {"tool": tool, "wobj": wobj, "ao": ao, "do": do}
 
+    conf = steady_confdata(conf, np.degrees(np.asarray(traj.q_rad, dtype=np.float64)))
     rows, speeds = _render_rows(traj, conf, names, extruder, opts, cartesian_travel,
-                                cell.ao_scale, scale_lag_s, dip_lag_s)
+                                cell.ao_scale, scale_lag_s, dip_lag_s, ao_step)
     decls = _declarations(cell, tool, wobj, speeds, extruder)
     off = _extruder_off(extruder, names)
     triggers = _constant_triggers(extruder, names, scale_lag_s)
@@ -299,14 +300,15 @@ def render_rapid(stem: str, traj: Trajectory, cell: RapidCell, confdata: np.ndar
             f"! extruder {extruder}; times are the planned segment times (\\T)"]
 
     # single module: header, declarations, main(), rows, footer
-    init = ["    ConfL \\On;", "    SingArea \\Off;"] + off + triggers
-    single_fixed = 1 + len(info) + len(decls) + 1 + len(init) + len(off) + 2
+    init = ["    ConfL \\On;", "    SingArea \\Off;"] + off + _override_check() + triggers
+    tail = off + _error_handler(off) + ["  ENDPROC"] + _stop_routine(off)
+    single_fixed = 1 + len(info) + len(decls) + 1 + len(init) + len(tail) + 1
     total_rows = int(rows.lines.sum())
     if single_fixed + total_rows <= max_lines:
         mod = _module_name(base, "")
         text = "\n".join([f"MODULE {mod}"] + info + decls + ["  PROC main()"] + init) + "\n"
         text += "".join(rows.text.tolist())
-        text += "\n".join(off + ["  ENDPROC", "ENDMODULE"]) + "\n"
+        text += "\n".join(tail + ["ENDMODULE"]) + "\n"
         if progress:
             progress(1, 1)
         if notes is not None:
@@ -314,7 +316,15 @@ def render_rapid(stem: str, traj: Trajectory, cell: RapidCell, confdata: np.ndar
         return {f"{stem}.mod": text}
 
     load_path = _load_path(load_dir)
-    bounds, forced = _plan_parts(rows, max_lines - _PART_HEADER_LINES)
+    bounds, over = _plan_parts(rows, max_lines - _PART_HEADER_LINES)
+    for k, n in over:
+        a, b = int(bounds[k]), int(bounds[k + 1])
+        rows.notes.append(
+            f"part {k + 1} has {n + _PART_HEADER_LINES} lines, more than --max-lines "
+            f"{max_lines}: extrusion run {int(rows.run[a:b][rows.run[a:b] >= 0].max(initial=-1))} "
+            f"runs longer than a module without a standstill, so the part is kept whole (a cut "
+            f"while the robot moves would stop it with the extruder on); check that the "
+            f"controller loads a module this size")
     n_parts = len(bounds) - 1
     width = max(2, len(str(n_parts)))
     files: dict[str, str] = {}
@@ -327,13 +337,7 @@ def render_rapid(stem: str, traj: Trajectory, cell: RapidCell, confdata: np.ndar
         fname = f"{stem}{suffix}.mod"
         _rapid_string(fname, "part module file name")
         _rapid_string(load_path + fname, "part module path (load directory + file name)")
-        if a in forced:
-            msg = (f"part {k + 1} starts inside extrusion run {int(rows.run[a])}: the run alone "
-                   f"needs more than {max_lines} lines; the robot may pause there")
-            rows.notes.append(msg)
-            second = "! WARNING: starts inside an extrusion run (run longer than max_lines)"
-        else:
-            second = "! starts at a travel move; tool, wobj and speeds are in the main module"
+        second = "! starts where the robot stands, extruder off; tool, wobj, speeds in main"
         head = [f"MODULE {mod}",
                 f"! nps: {_comment(stem)} part {k + 1} of {n_parts}: moves {a}..{b - 1}",
                 second, f"  PROC {proc}()"]
@@ -350,7 +354,7 @@ def render_rapid(stem: str, traj: Trajectory, cell: RapidCell, confdata: np.ndar
             [f"! loads {n_parts} part modules from {_comment(load_dir)} in turn"] + decls +
             [f"  VAR loadsession {LOAD_SESSIONS[0]};", f"  VAR loadsession {LOAD_SESSIONS[1]};",
              f"  CONST string {LOAD_DIR} := {_rapid_string(load_path, 'load directory')};",
-             "  PROC main()"] + init + loader + off + ["  ENDPROC", "ENDMODULE"])
+             "  PROC main()"] + init + loader + tail + ["ENDMODULE"])
     if len(main) > max_lines:
         raise InputError(f"--max-lines {max_lines} is too small: the main module alone needs "
                          f"{len(main)} lines for {n_parts} parts")
@@ -453,6 +457,35 @@ def _constant_triggers(extruder: str, names: dict, scale_lag_s: float) -> list[s
     return []
 
 
+STOP_ROUTINE = "nps_extruder_off"
+
+
+def _override_check() -> list[str]:
+    """The plan's times and (in ao / do mode) the extruder's rates hold at 100 % speed override
+    only: a lower override stretches the motion, not the rate. Refuse to start otherwise."""
+    return ["    IF CSpeedOverride() <> 100 THEN",
+            '      TPWrite "nps: set the speed override to 100 % and restart";',
+            "      EXIT;",
+            "    ENDIF"]
+
+
+def _error_handler(off: list[str]) -> list[str]:
+    """An error anywhere in the program (the parts have no handler of their own, so errors
+    reach main's) switches the extruder off before the program stops."""
+    if not off:
+        return []
+    return ["  ERROR"] + off + ["    RAISE;"]
+
+
+def _stop_routine(off: list[str]) -> list[str]:
+    """A routine that switches the extruder off, for the controller's STOP / QSTOP event
+    routines (system parameters, Controller > Event Routine): a program stop leaves outputs as
+    they are otherwise."""
+    if not off:
+        return []
+    return [f"  PROC {STOP_ROUTINE}()"] + off + ["  ENDPROC"]
+
+
 def _extruder_off(extruder: str, names: dict) -> list[str]:
     if extruder in ("ao", "triggspeed"):
         return [f"    SetAO {names['ao']}, 0;"]
@@ -503,16 +536,19 @@ def _loader(calls: list[tuple[str, str, str]]) -> list[str]:
     return out
 
 
-def _plan_parts(rows: _Rows, budget: int) -> tuple[np.ndarray, set]:
+def _plan_parts(rows: _Rows, budget: int) -> tuple[np.ndarray, list]:
     """Part boundaries (row indices, first 0, last M): greedy fill up to `budget` lines, cut at
-    the last legal row (extruder off) that fits; a cut inside a run only where none fits."""
+    the last row where the robot stands with the extruder off that fits. Where none fits (one
+    run longer than a module) the part grows to the next such row: a cut while the robot moves
+    would drain the motion queue and stop it with the extruder on. Returns the bounds and the
+    (part index, lines) of the parts over the budget."""
     M = rows.lines.size
     if int(rows.lines.max()) > budget:
         raise InputError(f"max lines is too small: one move needs {int(rows.lines.max())} lines")
     cum = np.concatenate(([0], np.cumsum(rows.lines)))
     legal = np.flatnonzero(rows.legal_cut)
     bounds = [0]
-    forced = set()
+    over = []
     s = 0
     while s < M:
         e = int(np.searchsorted(cum, cum[s] + budget, side="right")) - 1  # rows s..e-1 fit
@@ -520,16 +556,20 @@ def _plan_parts(rows: _Rows, budget: int) -> tuple[np.ndarray, set]:
             bounds.append(M)
             break
         j = int(np.searchsorted(legal, e, side="right")) - 1
-        c = int(legal[j]) if j >= 0 and legal[j] > s else e
-        if c == e and not rows.legal_cut[e]:
-            forced.add(e)
+        if j >= 0 and legal[j] > s:
+            c = int(legal[j])
+        else:
+            k = int(np.searchsorted(legal, s, side="right"))
+            c = int(legal[k]) if k < legal.size else M
+            over.append((len(bounds) - 1, int(cum[c] - cum[s])))
         bounds.append(c)
         s = c
-    return np.asarray(bounds, dtype=np.int64), forced
+    return np.asarray(bounds, dtype=np.int64), over
 
 
 def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str, opts: dict,
-                 cartesian_travel, ao_scale: float, scale_lag_s: float, dip_lag_s: float):
+                 cartesian_travel, ao_scale: float, scale_lag_s: float, dip_lag_s: float,
+                 ao_step: float):
     M = len(traj)
     xyz = np.asarray(traj.xyz_m, dtype=np.float64)
     q = np.asarray(traj.quat_wxyz, dtype=np.float64)
@@ -607,38 +647,57 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     fine = at_rest.copy()
     fine[-1] = True
     zone = np.where(fine, "fine", np.where(ext, opts["zone"], opts["travel_zone"])).astype(object)
+    # where a travel meets a bead (the arrival at a run's start point, the row after its end) a
+    # larger zone would round the bead's first or last millimetres off
+    meets = ~ext & (nxt_ext | prv_ext) & ~fine
+    zone[meets] = _smaller_zone(opts["travel_zone"], "z1")
 
     pre = np.full(M, "", dtype=object)
     instr = np.full(M, "MoveL", dtype=object)
     trig = np.full(M, "", dtype=object)     # the trigger arguments after the speed
     n_pre = np.zeros(M, dtype=np.int64)
     idx = np.zeros(0, dtype=np.int64)
-    if extruder == "ao":
-        # a piecewise-constant output must carry each segment's mean rate (its filament over
-        # its \T), not the rate at the target: that is 0 where a run ends standing, which would
-        # leave the whole last segment dry, and it overshoots on a segment that accelerates
+    if extruder in ("ao", "triggspeed"):
         e_mm = _on_extrusion(traj.e_per_m, ext, "e_per_m") * seg_mm * 1e-3
-        val = np.divide(e_mm, T, out=np.zeros(M), where=T > 0) * float(ao_scale)
-        prec = _sig7_decimals(val, 4)
-        val = _round_to(val, prec)
-        changed = ext & (run_start | np.insert(val[1:] != val[:-1], 0, True))
-        idx = np.flatnonzero(changed)
-        fmt = f"    TriggIO {TRIG}, 0\\Start\\AOp:={names['ao']}, %.*f;\n\0"
+        # groups of consecutive segments of one run whose value stays on one step of a
+        # geometric grid (ratio 1 + ao_step): a new output value only where it changes by more
+        # than the step. Each group's value carries its filament exactly (its filament over its
+        # time, or per TCP mm), so no segment is off by more than the step
+        denom = T if extruder == "ao" else seg_mm    # per second, or per TCP mm
+        per = np.divide(e_mm, denom, out=np.zeros(M), where=denom > 0)
+        if ao_step > 0:
+            level = np.where(per > 0, np.floor(np.log(np.maximum(per, 1e-300)) /
+                                               math.log1p(ao_step)), -1e18)
+        else:
+            level = per
+        start = ext & (run_start | np.insert(level[1:] != level[:-1], 0, True))
+        gid = np.cumsum(start) - 1
+        sel = ext & (gid >= 0)
+        n_g = int(start.sum())
+        g_e = np.bincount(gid[sel], weights=e_mm[sel], minlength=n_g)
+        g_d = np.bincount(gid[sel], weights=denom[sel], minlength=n_g)
+        g_val = np.divide(g_e, g_d, out=np.zeros(n_g), where=g_d > 0) * float(ao_scale)
+        val = np.where(sel, g_val[np.maximum(gid, 0)], 0.0)
+        idx = np.flatnonzero(start)
+        if extruder == "ao":
+            # a piecewise-constant output carries each group's mean rate, not the rate at the
+            # target: that is 0 where a run ends standing, which would leave the last segment
+            # dry, and it overshoots on a segment that accelerates. It is set by a trigger at
+            # distance 0 of the move's own path, so it changes where the segment starts
+            prec = _sig7_decimals(val, 4)
+            val = _round_to(val, prec)
+            fmt = f"    TriggIO {TRIG}, 0\\Start\\AOp:={names['ao']}, %.*f;\n\0"
+            instr[idx] = "TriggL"
+            trig[idx] = f", {TRIG}"
+        else:
+            prec = _sig_decimals(val, 4, 6)
+            val = _round_to(val, prec)
+            dip = f"\\DipLag:={_num(dip_lag_s, 3)}" if dip_lag_s > 0 else ""
+            fmt = (f"    TriggSpeed {TRIG}, 0\\Start, {_num(scale_lag_s, 3)}, {names['ao']}, %.*f"
+                   f"{dip};\n\0")
+            instr[ext] = "TriggL"
+            trig[ext] = f", {TRIG}"
         pre[idx] = _format_rows(fmt, [prec[idx], val[idx] + 0.0])
-        instr[idx] = "TriggL"
-        trig[idx] = f", {TRIG}"
-    elif extruder == "triggspeed":
-        scale = _on_extrusion(traj.e_per_m, ext, "e_per_m") / 1e3 * float(ao_scale)
-        prec = _sig_decimals(scale, 4, 6)
-        scale = _round_to(scale, prec)
-        changed = ext & (run_start | np.insert(scale[1:] != scale[:-1], 0, True))
-        idx = np.flatnonzero(changed)
-        dip = f"\\DipLag:={_num(dip_lag_s, 3)}" if dip_lag_s > 0 else ""
-        fmt = (f"    TriggSpeed {TRIG}, 0\\Start, {_num(scale_lag_s, 3)}, {names['ao']}, %.*f"
-               f"{dip};\n\0")
-        pre[idx] = _format_rows(fmt, [prec[idx], scale[idx] + 0.0])
-        instr[ext] = "TriggL"
-        trig[ext] = f", {TRIG}"
     elif extruder == "do":
         instr[run_start] = "TriggL"
         trig[run_start] = f", {TRIG_ON}"
@@ -679,6 +738,42 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     legal = (~ext | run_start) & np.insert(fine[:-1], 0, False)
     legal[0] = False
     return _Rows(text=text, lines=lines, legal_cut=legal, run=run), speeds
+
+
+def _smaller_zone(a: str, b: str) -> str:
+    return a if ZONES.index(a) <= ZONES.index(b) else b
+
+
+def steady_confdata(conf: np.ndarray, joints_deg: np.ndarray, tol_deg: float = 0.01
+                    ) -> np.ndarray:
+    """confdata with no target on a quadrant boundary: where axis 1, 4 or 6 is within `tol_deg`
+    of a multiple of 90 deg (q1 = 0, q4 = 180, q6 = 0 on a symmetric pose), the printed pose
+    rounded to 3 / 6 decimals may put the controller's own solution on either side, and under
+    ConfL \\On a quadrant other than the programmed one stops the robot. Such a target takes the
+    quadrant of the nearest target before it (else after it) that is clear of the boundary and
+    within 45 deg of it on that axis, i.e. the side the robot is coming from (or going to)."""
+    conf = np.array(conf, dtype=np.int64, copy=True)
+    q = np.asarray(joints_deg, dtype=np.float64)
+    n = len(conf)
+    rows = np.arange(n)
+    for col, axis in ((0, 0), (1, 3), (2, 5)):
+        a = q[:, axis]
+        near = np.abs(a - 90.0 * np.round(a / 90.0)) < tol_deg
+        if not near.any():
+            continue
+        clear = np.where(~near, rows, -1)
+        before = np.maximum.accumulate(clear)
+        after = np.minimum.accumulate(np.where(~near, rows, n)[::-1])[::-1]
+        take = np.full(n, -1)
+        ok_b = near & (before >= 0)
+        ok_b[ok_b] = np.abs(a[before[ok_b]] - a[ok_b]) < 45.0
+        take[ok_b] = before[ok_b]
+        ok_a = near & ~ok_b & (after < n)
+        ok_a[ok_a] = np.abs(a[after[ok_a]] - a[ok_a]) < 45.0
+        take[ok_a] = after[ok_a]
+        sel = take >= 0
+        conf[sel, col] = conf[take[sel], col]
+    return conf
 
 
 def _on_extrusion(values, ext: np.ndarray, what: str) -> np.ndarray:

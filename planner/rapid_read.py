@@ -49,7 +49,7 @@ _TOKEN = re.compile(r"""[ \t\r]*(?:
 _KINDS = (None, "comment", "str", "num", "id", "op", "bad")
 
 KEYWORDS = frozenset("""MODULE ENDMODULE PROC ENDPROC LOCAL PERS CONST VAR TRUE FALSE AND OR
-XOR NOT DIV MOD IF THEN ELSE ENDIF FOR WHILE ENDFOR ENDWHILE RETURN""".split())
+XOR NOT DIV MOD IF THEN ELSE ENDIF FOR WHILE ENDFOR ENDWHILE RETURN ERROR RAISE""".split())
 
 
 # a token is a plain tuple (kind, text, line): kind 'id', 'kw', 'num', 'str', 'op' or 'eof'
@@ -121,12 +121,31 @@ class Decl:
 
 
 @dataclass
+class If:
+    cond: object
+    then: list
+    other: list
+    line: int
+
+
+@dataclass
 class Proc:
     name: str
     local: bool
     decls: list
     body: list
     line: int
+    error: list = field(default_factory=list)   # the ERROR handler's statements
+
+
+def _flat(statements: list):
+    """Every statement, those inside IF blocks included, in order."""
+    for st in statements:
+        if isinstance(st, If):
+            yield from _flat(st.then)
+            yield from _flat(st.other)
+        else:
+            yield st
 
 
 @dataclass
@@ -219,13 +238,39 @@ class _Parser:
         decls, body = [], []
         while self.peek()[0] == "kw" and self.peek()[1] in ("PERS", "CONST", "VAR"):
             decls.append(self.decl(False))
-        while not self.at("kw", "ENDPROC"):
+        while not self.at("kw", "ENDPROC") and not self.at("kw", "ERROR"):
             body.append(self.statement())
+        error = []
+        if self.at("kw", "ERROR"):
+            self.take()
+            while not self.at("kw", "ENDPROC"):
+                error.append(self.statement())
         self.take()
-        return Proc(name, local, decls, body, line)
+        return Proc(name, local, decls, body, line, error)
 
     def statement(self):
         tok = self.peek()
+        if tok[0] == "kw" and tok[1] == "IF":
+            self.take()
+            cond = self.expr()
+            self.expect("kw", "THEN")
+            then, other = [], []
+            while not (self.at("kw", "ELSE") or self.at("kw", "ENDIF")):
+                if self.at("eof") or self.at("kw", "ENDPROC"):
+                    self.err("IF without ENDIF")
+                then.append(self.statement())
+            if self.at("kw", "ELSE"):
+                self.take()
+                while not self.at("kw", "ENDIF"):
+                    if self.at("eof") or self.at("kw", "ENDPROC"):
+                        self.err("IF without ENDIF")
+                    other.append(self.statement())
+            self.take()
+            return If(cond, then, other, tok[2])
+        if tok[0] == "kw" and tok[1] == "RAISE":
+            self.take()
+            self.expect("op", ";")
+            return Call("RAISE", None, [], tok[2])
         if tok[0] == "op" and tok[1] == "%":
             self.take()
             late = self.expr()
@@ -274,8 +319,17 @@ class _Parser:
                 out.append(Arg(None, self.expr(), line))
             first = False
 
-    # expr := term {('+'|'-'|'*'|'/') term}
+    # expr := sum [('=' | '<>' | '<' | '>' | '<=' | '>=') sum]
     def expr(self):
+        left = self.sum()
+        tok = self.t[self.i]
+        if tok[0] == "op" and tok[1] in ("=", "<>", "<", ">", "<=", ">="):
+            self.i += 1
+            return ("cmp", tok[1], left, self.sum())
+        return left
+
+    # sum := term {('+'|'-'|'*'|'/') term}
+    def sum(self):
         left = self.term()
         tok = self.t[self.i]
         while tok[0] == "op" and tok[1] in ("+", "-", "*", "/"):
@@ -292,6 +346,15 @@ class _Parser:
         if kind == "num":
             return float(tok[1])
         if kind == "id":
+            if t[self.i][0] == "op" and t[self.i][1] == "(":   # a function call
+                self.i += 1
+                args = []
+                while not self.at("op", ")"):
+                    args.append(self.expr())
+                    if not self.at("op", ")"):
+                        self.expect("op", ",")
+                self.i += 1
+                return ("call", tok[1], args)
             return Ident(tok[1])
         if kind == "op":
             text = tok[1]
@@ -373,7 +436,12 @@ SIGNATURES: dict[str, tuple[int, set, set]] = {
     "WAITLOAD": (1, {"UNLOADPATH", "UNLOADFILE"}, {"CHECKREF"}),
     "LOAD": (1, {"FILE"}, {"DYNAMIC", "CHECKREF"}),
     "UNLOAD": (1, {"FILE"}, {"ERRIFCHANGED", "SAVE"}),
+    "TPWRITE": (1, {"NUM", "BOOL", "POS", "ORIENT", "DNUM"}, set()),
+    "EXIT": (0, set(), set()),
+    "RAISE": (0, set(), set()),
 }
+# functions a program may call, with their argument count
+FUNCTIONS = {"CSPEEDOVERRIDE": 0}
 # data types that can only be variables (RAPID reference: triggdata, loadsession)
 VAR_ONLY = frozenset(("triggdata", "loadsession"))
 # data the controller predefines
@@ -416,14 +484,17 @@ class RapidReading:
     calls: list              # (file, module, proc) of each late-bound call, in order
     data: dict               # upper-case name -> evaluated value of the entry module's data
     problems: list           # what a controller would reject
+    messages: list = field(default_factory=list)  # what the program wrote to the pendant
 
 
 def read_program(files: Mapping[str, str] | str | Path, *, signals: tuple[str, ...] = (),
-                 ao_signal: str | None = None, do_signal: str | None = None) -> RapidReading:
+                 ao_signal: str | None = None, do_signal: str | None = None,
+                 speed_override: float = 100.0) -> RapidReading:
     """Parse, check and run a program: a {file name: text} mapping, a directory or a .mod file.
 
     `signals`: I/O signal names configured on the controller (they are not declared in RAPID).
-    `ao_signal` / `do_signal`: the outputs whose values are recorded per move.
+    `ao_signal` / `do_signal`: the outputs whose values are recorded per move. `speed_override`:
+    the percentage `CSpeedOverride()` returns.
     Raises RapidSyntaxError when a module does not parse; other findings go to `problems`.
     """
     if not isinstance(files, Mapping):
@@ -442,9 +513,10 @@ def read_program(files: Mapping[str, str] | str | Path, *, signals: tuple[str, .
     if len(set(names)) != len(names):
         problems.append("two modules share a name")
     problems += _declaration_problems(modules, entry, signals)
-    run = _Runner(modules, entry, ao_signal, do_signal, problems)
+    run = _Runner(modules, entry, ao_signal, do_signal, problems, speed_override)
     run.run()
-    return RapidReading(run.moves(), modules, entry, run.calls, run.global_data, problems)
+    return RapidReading(run.moves(), modules, entry, run.calls, run.global_data, problems,
+                        run.messages)
 
 
 def _significant_digits(text: str) -> int:
@@ -470,9 +542,23 @@ def _lexical_problems(file: str, tokens: list[Token]) -> list[str]:
 def _idents(value, out: list):
     if isinstance(value, Ident):
         out.append(value)
+    elif isinstance(value, tuple) and value and value[0] == "call":
+        _idents(value[2], out)
+    elif isinstance(value, tuple) and value and value[0] == "cmp":
+        _idents(value[2:], out)
     elif isinstance(value, (list, tuple)):
         for v in value:
             _idents(v, out)
+
+
+def _calls(value, out: list):
+    """Function calls inside an expression."""
+    if isinstance(value, tuple) and value and value[0] == "call":
+        out.append(value)
+        _calls(value[2], out)
+    elif isinstance(value, (list, tuple)):
+        for v in value:
+            _calls(v, out)
 
 
 def _declaration_problems(modules: dict, entry: str, signals) -> list[str]:
@@ -492,8 +578,23 @@ def _declaration_problems(modules: dict, entry: str, signals) -> list[str]:
         visible = own | main_global | PREDEFINED | sig
         for p in mod.procs:
             local = visible | {d.name.upper() for d in p.decls}
-            for st in p.body:
+            for st in list(_flat(p.body)) + list(_flat(p.error)) + [
+                    If(c.cond, [], [], c.line) for c in _ifs(p.body + p.error)]:
                 used: list = []
+                if isinstance(st, If):
+                    funcs: list = []
+                    _calls(st.cond, funcs)
+                    for fn in funcs:
+                        if fn[1].upper() not in FUNCTIONS:
+                            out.append(f"{file}:{st.line}: unknown function {fn[1]}")
+                        elif len(fn[2]) != FUNCTIONS[fn[1].upper()]:
+                            out.append(f"{file}:{st.line}: {fn[1]} takes "
+                                       f"{FUNCTIONS[fn[1].upper()]} arguments")
+                    _idents(st.cond, used)
+                    for name in used:
+                        if name.upper() not in local:
+                            out.append(f"{file}:{st.line}: {name} is not declared")
+                    continue
                 if isinstance(st, Call):
                     if st.name is not None:
                         key = st.name.upper()
@@ -519,6 +620,13 @@ def _declaration_problems(modules: dict, entry: str, signals) -> list[str]:
     return out
 
 
+def _ifs(statements: list):
+    for st in statements:
+        if isinstance(st, If):
+            yield st
+            yield from _ifs(st.then + st.other)
+
+
 def _signature_problems(file: str, st: Call) -> list[str]:
     n_req, opt, sw = SIGNATURES[st.name.upper()]
     req = [a for a in st.args if a.name is None]
@@ -539,7 +647,7 @@ def _signature_problems(file: str, st: Call) -> list[str]:
 class _Runner:
     """Follows the main procedure: loader instructions, late-bound calls, moves, I/O."""
 
-    def __init__(self, modules, entry, ao_signal, do_signal, problems):
+    def __init__(self, modules, entry, ao_signal, do_signal, problems, speed_override=100.0):
         self.modules = modules
         self.by_name = {m.name.upper(): (f, m) for f, m in modules.items()}
         self.entry = entry
@@ -556,6 +664,9 @@ class _Runner:
         self.load_paths: dict[str, str] = {}     # module -> path it was loaded from
         self.rows: list[tuple] = []
         self.depth = 0
+        self.exited = False
+        self.messages: list[str] = []            # TPWrite texts, in order
+        self.speed_override = speed_override
 
     def _data(self, mod: Module) -> dict:
         env = {}
@@ -574,6 +685,16 @@ class _Runner:
         if isinstance(v, list):
             return [self._eval(x, env) for x in v]
         if isinstance(v, tuple):
+            if v[0] == "call":
+                if v[1].upper() == "CSPEEDOVERRIDE":
+                    return float(self.speed_override)
+                return v
+            if v[0] == "cmp":
+                a, b = self._eval(v[2], env), self._eval(v[3], env)
+                if not (isinstance(a, float) and isinstance(b, float)):
+                    return v
+                return {"=": a == b, "<>": a != b, "<": a < b, ">": a > b, "<=": a <= b,
+                        ">=": a >= b}[v[1]]
             if v[0] == "neg":
                 x = self._eval(v[1], env)
                 return -x if isinstance(x, float) else ("neg", x)
@@ -619,7 +740,20 @@ class _Runner:
             env.update(self._data(mod))
         for d in proc.decls:
             env[d.name.upper()] = self._eval(d.value, env)
-        for st in proc.body:
+        self._block(file, mod, proc.body, env)
+        self.depth -= 1
+
+    def _block(self, file: str, mod: Module, statements: list, env: dict):
+        for st in statements:
+            if self.exited:
+                return
+            if isinstance(st, If):
+                cond = self._eval(st.cond, env)
+                if not isinstance(cond, bool):
+                    self.problems.append(f"{file}:{st.line}: IF condition is not a bool")
+                    continue
+                self._block(file, mod, st.then if cond else st.other, env)
+                continue
             if isinstance(st, Assign):
                 env[st.target.upper()] = self._eval(st.value, env)
                 continue
@@ -640,7 +774,12 @@ class _Runner:
                     self.problems.append(f"{file}:{st.line}: call of unknown {st.name}")
                 else:
                     self._exec(target[0], target[1], target[2], self.global_data)
-        self.depth -= 1
+
+    def _i_exit(self, file, st, env):
+        self.exited = True
+
+    def _i_tpwrite(self, file, st, env):
+        self.messages.append(str(self._req(st, env)[0]))
 
     def _find_proc(self, name: str, module: str | None = None):
         for key in ([module.upper()] if module else list(self.loaded)):

@@ -702,6 +702,16 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
         instr[run_start] = "TriggL"
         trig[run_start] = f", {TRIG_ON}"
     n_pre[idx] = 1  # each of those rows carries one trigger definition before its move
+    # targets on a quadrant boundary run under ConfL \\Off: from the rounded pose the controller
+    # may compute the neighbouring quadrant and, under \\On, stop; under \\Off it takes the
+    # solution nearest the joints it has, which the plan keeps continuous
+    on_edge = linear & _on_quadrant_edge(np.degrees(joints))
+    on_edge[0] = False
+    edge_start = on_edge & ~np.insert(on_edge[:-1], 0, False)
+    edge_end = ~on_edge & np.insert(on_edge[:-1], 0, False)
+    pre[edge_start] = "    ConfL \\Off;\n" + pre[edge_start]
+    pre[edge_end] = "    ConfL \\On;\n" + pre[edge_end]
+    n_pre += edge_start | edge_end
     if extruder != "none":
         # the output goes to 0 where the run's last segment ends, on the path
         with_first = run_end & (trig != "")
@@ -725,9 +735,9 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     if np.any(np.abs(deg) >= 1000):
         raise ValueError("joint angles must be under 1000 deg")
     j = joint_idx
-    cols = [deg[j, 0], deg[j, 1], deg[j, 2], deg[j, 3], deg[j, 4], deg[j, 5], speed[j],
+    cols = [pre[j], deg[j, 0], deg[j, 1], deg[j, 2], deg[j, 3], deg[j, 4], deg[j, 5], speed[j],
             T_prec[j], T[j], zone[j]]
-    fmt = ("    MoveAbsJ [[%.4f,%.4f,%.4f,%.4f,%.4f,%.4f]," + EAX + "], %s\\T:=%.*f, %s, " +
+    fmt = ("%s    MoveAbsJ [[%.4f,%.4f,%.4f,%.4f,%.4f,%.4f]," + EAX + "], %s\\T:=%.*f, %s, " +
            names["tool"] + ";\n\0")
     text[j] = _format_rows(fmt, cols)
     d0 = ",".join(f"{c:.4f}" for c in deg[0] + 0.0)
@@ -744,14 +754,24 @@ def _smaller_zone(a: str, b: str) -> str:
     return a if ZONES.index(a) <= ZONES.index(b) else b
 
 
-def steady_confdata(conf: np.ndarray, joints_deg: np.ndarray, tol_deg: float = 0.01
+QUADRANT_TOL_DEG = 0.01   # far more than rounding the pose to 3 / 6 decimals moves a joint
+
+
+def _on_quadrant_edge(joints_deg: np.ndarray, tol_deg: float = QUADRANT_TOL_DEG) -> np.ndarray:
+    """Rows whose axis 1, 4 or 6 is within tol_deg of a multiple of 90 deg."""
+    a = np.asarray(joints_deg, dtype=np.float64)[:, [0, 3, 5]]
+    return np.any(np.abs(a - 90.0 * np.round(a / 90.0)) < tol_deg, axis=1)
+
+
+def steady_confdata(conf: np.ndarray, joints_deg: np.ndarray, tol_deg: float = QUADRANT_TOL_DEG
                     ) -> np.ndarray:
     """confdata with no target on a quadrant boundary: where axis 1, 4 or 6 is within `tol_deg`
     of a multiple of 90 deg (q1 = 0, q4 = 180, q6 = 0 on a symmetric pose), the printed pose
     rounded to 3 / 6 decimals may put the controller's own solution on either side, and under
     ConfL \\On a quadrant other than the programmed one stops the robot. Such a target takes the
     quadrant of the nearest target before it (else after it) that is clear of the boundary and
-    within 45 deg of it on that axis, i.e. the side the robot is coming from (or going to)."""
+    within 45 deg of it on that axis, i.e. the side the robot is coming from (or going to).
+    The writer also runs such targets under ConfL \\Off (see `_render_rows`)."""
     conf = np.array(conf, dtype=np.int64, copy=True)
     q = np.asarray(joints_deg, dtype=np.float64)
     n = len(conf)

@@ -1,0 +1,155 @@
+"""Replay the RAPID program of a real plan (the bundled example, reduced, split into parts) with
+an interpreter of its own (tests/rapid_replay.py) and check what the robot and extruder do."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner import kinematics as kin
+from planner.pipeline import PlanOptions, plan_gcode, rapid_cell
+from planner.rapid import render_rapid
+
+from rapid_replay import replay
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "dome_square.gcode"
+MAX_LINES = 3000
+
+
+@pytest.fixture(scope="module")
+def plan():
+    res = plan_gcode(EXAMPLE, PlanOptions())
+    traj = res.trajectory
+    conf = kin.confdata(res.cell.robot, traj.q_rad)
+    out = {}
+    for mode in ("ao", "triggspeed"):
+        notes: list[str] = []
+        files = render_rapid("dome", traj, rapid_cell(res.cell), conf, max_lines=MAX_LINES,
+                             extruder=mode, notes=notes)
+        out[mode] = (files, notes)
+    return res, out
+
+
+def _planned_rate(traj):
+    """Filament mm/s the timing planned on each row's arriving segment."""
+    return np.asarray(traj.e_rate_mm_s, float)
+
+
+def test_every_bead_has_the_extruder_on_at_the_planned_rate(plan):
+    res, out = plan
+    files, notes = out["ao"]
+    traj = res.trajectory
+    rp = replay(files, ao_signal=res.cell.extruder_ao)
+    assert len(rp.moves) == len(traj)
+    ao = np.array([m.ao for m in rp.moves])
+    ext = np.asarray(traj.extrude, bool).copy()
+    ext[0] = False
+    want = _planned_rate(traj) * rapid_cell(res.cell).ao_scale
+    # one value per group of segments within the 1 % step, plus 4-decimal rounding
+    assert np.all(np.abs(ao[ext] - want[ext]) <= 0.0101 * want[ext] + 5e-5)
+    assert np.all(ao[ext] > 0)
+    travel = ~ext
+    travel[0] = False
+    assert np.all(ao[travel] == 0)
+    # a new value where the rate leaves its 1 % band (and at every run start): the issue's
+    # program had 99 % of its updates change the value by under 0.1 %
+    vals = np.array([float(v) for f in sorted(files) for v in re.findall(
+        r"TriggIO nps_trig, 0\\Start\\AOp:=\w+, ([\d.]+);", files[f])])
+    change = np.abs(vals[1:] / vals[:-1] - 1)
+    assert vals.size < 0.6 * ext.sum()
+    assert np.mean(change < 0.001) < 0.05 and np.mean(change < 0.01) < 0.1
+
+
+def test_triggspeed_scale_follows_the_filament_per_mm(plan):
+    res, out = plan
+    files, _ = out["triggspeed"]
+    traj = res.trajectory
+    rp = replay(files, ao_signal=res.cell.extruder_ao)
+    scale = np.array([m.speed_scale for m in rp.moves])
+    ext = np.asarray(traj.extrude, bool).copy()
+    ext[0] = False
+    want = np.asarray(traj.e_per_m, float)[ext] / 1e3 * rapid_cell(res.cell).ao_scale
+    assert np.all(np.abs(scale[ext] - want) <= 0.0101 * want + 5e-4 * want)
+
+
+def test_no_module_boundary_while_the_robot_moves(plan):
+    res, out = plan
+    files, notes = out["ao"]
+    rp = replay(files, ao_signal=res.cell.extruder_ao)
+    assert len(rp.calls) == len(files) - 1 >= 3        # the example needs several parts
+    assert rp.calls == sorted(f for f in files if not f.endswith("_main.mod"))
+    assert rp.moving_boundaries == [] and rp.io_while_moving == []
+    assert notes == []
+    # the check can fail: the same program cut every 700 lines must cut inside runs or warn
+    traj = res.trajectory
+    conf = kin.confdata(res.cell.robot, traj.q_rad)
+    small_notes: list[str] = []
+    small = render_rapid("dome", traj, rapid_cell(res.cell), conf, max_lines=700,
+                         notes=small_notes)
+    rs = replay(small, ao_signal=res.cell.extruder_ao)
+    assert rs.moving_boundaries == []
+    assert any("runs longer than a module" in n for n in small_notes)
+    assert any(t.count("\n") > 700 for t in small.values())
+    # and the replay sees a boundary reached on the fly (a part ending in a fly-by move)
+    first = sorted(f for f in files if not f.endswith("_main.mod"))[0]
+    head, _, tail = files[first].rpartition(", fine, ")
+    broken = dict(files, **{first: head + ", z1, " + tail})
+    assert replay(broken, ao_signal=res.cell.extruder_ao).moving_boundaries
+
+
+def test_program_time_is_the_cycle_time_and_no_move_is_too_short(plan):
+    res, out = plan
+    files, _ = out["ao"]
+    traj = res.trajectory
+    rp = replay(files, ao_signal=res.cell.extruder_ao)
+    t = np.array([np.nan if m.t_s is None else m.t_s for m in rp.moves])
+    assert np.isnan(t[0]) and np.all(t[1:] > 0)
+    assert abs(np.nansum(t) - res.timing.cycle_s) < 1e-5
+    min_s = res.options.reduce.min_move_ms * 1e-3
+    ext = np.asarray(traj.extrude, bool)
+    assert t[1:][ext[1:]].min() >= min_s - 1e-6
+    # travel: the chained hops and the travel samples too
+    short_travel = np.flatnonzero(~ext[1:] & (t[1:] < min_s - 1e-6)) + 1
+    assert short_travel.size <= 0.01 * len(t), short_travel[:10]
+
+
+def test_no_target_on_a_quadrant_boundary_under_confl_on(plan):
+    res, out = plan
+    files, _ = out["ao"]
+    traj = res.trajectory
+    rp = replay(files, ao_signal=res.cell.extruder_ao)
+    q = np.degrees(np.asarray(traj.q_rad))[:, [0, 3, 5]]
+    lin = [i for i, m in enumerate(rp.moves) if m.conf is not None]
+    rows = [i for i in lin if rp.moves[i].confl_on]
+    assert len(rows) > 0.9 * len(rp.moves)
+    # under ConfL \On no target sits within 0.01 deg of a quadrant boundary (rounding the pose
+    # could put the controller's solution on the other side); those run under ConfL \Off
+    qa = q[rows]
+    assert not np.any(np.abs(qa - 90.0 * np.round(qa / 90.0)) < 0.01)
+    off = [i for i in lin if not rp.moves[i].confl_on]
+    assert 0 < len(off) < 0.01 * len(lin)
+    rows = lin
+    conf = np.array([rp.moves[i].conf[:3] for i in rows])
+    qr = q[rows]
+    quadrant = np.floor(qr / 90.0).astype(int)
+    near = np.abs(qr - 90.0 * np.round(qr / 90.0)) < 0.01
+    assert near.any()                                   # the example has such targets
+    assert np.array_equal(conf[~near], quadrant[~near])
+    # a target on a boundary carries the quadrant of a neighbouring target clear of it
+    for r, c in zip(*np.nonzero(near)):
+        before = [k for k in range(r - 1, -1, -1) if not near[k, c]][:1]
+        after = [k for k in range(r + 1, len(rows)) if not near[k, c]][:1]
+        assert conf[r, c] in {quadrant[k, c] for k in before + after}, (rows[r], c)
+
+
+def test_override_check_and_error_handler_switch_the_extruder_off(plan):
+    res, out = plan
+    files, _ = out["ao"]
+    ao = res.cell.extruder_ao
+    rp = replay(files, ao_signal=ao, speed_override=50)
+    assert rp.exited and rp.moves == [] and any("100 %" in m for m in rp.messages)
+    full = replay(files, ao_signal=ao)
+    assert not full.exited and full.messages == []
+    assert full.error_handlers["main"] == [f"SetAO {ao}, 0;", "RAISE;"]

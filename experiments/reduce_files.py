@@ -9,6 +9,8 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from planner import kinematics as kin
 from planner.errors import InputError
 from planner.pipeline import PlanOptions, plan_gcode, rapid_cell
@@ -16,6 +18,34 @@ from planner.rapid import render_rapid
 from planner.reduce import ReduceOptions, move_rate_stats
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "gcode"
+
+
+def hops_over_beads(traj, radius_mm: float, bead_mm: float = 0.2, step_mm: float = 0.05) -> int:
+    """Chained hops (a non-extruding segment between two extruding ones, flown without a stop)
+    whose straight line passes within radius_mm (xy) of material printed before it that stands
+    less than bead_mm below the hop, away from the hop's own ends."""
+    from scipy.spatial import cKDTree
+    ext = np.asarray(traj.extrude, bool)
+    xyz = np.asarray(traj.xyz_m) * 1e3
+    hop = np.flatnonzero(~ext[1:-1] & ext[:-2] & ext[2:]) + 1
+    printed = np.flatnonzero(ext)
+    tree = cKDTree(xyz[printed, :2])
+    n = 0
+    for i in hop:
+        p0, p1 = xyz[i - 1], xyz[i]
+        length = float(np.linalg.norm(p1[:2] - p0[:2]))
+        end = radius_mm + 0.05
+        if length <= 2 * end:
+            continue
+        s = np.arange(end, length - end, step_mm) / length
+        pts = p0 + s[:, None] * (p1 - p0)
+        for k, near in enumerate(tree.query_ball_point(pts[:, :2], radius_mm)):
+            rows = printed[near]
+            rows = rows[rows < i - 1]
+            if np.any(xyz[rows, 2] > pts[k, 2] - bead_mm):
+                n += 1
+                break
+    return n
 
 
 def _plan(f: Path, opts: PlanOptions):
@@ -35,13 +65,13 @@ def main() -> None:
         raise SystemExit(f"no G-code under {a.data}")
     print("| file | targets before / after | moves/s p50 / p99 / max (before p99) | shortest move ms "
           "| max deviation mm / deg | short moves slowed | modules | cycle s before -> after | "
-          "change | RAPID warnings |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "change | hops over beads 0.25 / 0.45 mm | RAPID warnings |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for f in files:
         base, tag = _plan(f, PlanOptions(reduce=ReduceOptions(enabled=False)))
         res, _ = _plan(f, PlanOptions())
         if res.timing is None or base.timing is None:
-            print(f"| {f.relative_to(a.data)}{tag} | infeasible |" + " |" * 8)
+            print(f"| {f.relative_to(a.data)}{tag} | infeasible |" + " |" * 9)
             continue
         rep = res.reduction
         mv = move_rate_stats(res.trajectory)["all"]
@@ -58,7 +88,9 @@ def main() -> None:
               f"{mv['moves_per_s_max']:.1f} ({mv0['moves_per_s_p99']:.1f}) | "
               f"{mv['shortest_move_ms']:.1f} | {rep.max_path_dev_mm:.4f} / "
               f"{rep.max_orient_dev_deg:.3f} | {rep.short_moves_slowed:,} | {modules} | "
-              f"{c0:.1f} -> {c1:.1f} | {100 * (c1 / c0 - 1):+.2f} % | {len(notes)} |", flush=True)
+              f"{c0:.1f} -> {c1:.1f} | {100 * (c1 / c0 - 1):+.2f} % | "
+              f"{hops_over_beads(traj, 0.25)} / {hops_over_beads(traj, 0.45)} | {len(notes)} |",
+              flush=True)
 
 
 if __name__ == "__main__":

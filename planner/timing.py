@@ -146,6 +146,11 @@ class TravelSpec:
     chain_dz_m: float = 0.5e-3         # largest height change of a chained travel
     chain_radius_m: float = 0.5e-3     # printed points this close (xy) must not stand above it
     chain_z_tol_m: float = 0.05e-3     # ... by more than this (a flat nozzle tip on a slope does too)
+    # a chained hop flies at print height: printed material it passes over (within this xy
+    # distance of the hop, away from the hop's own ends) less than a bead height below it
+    # would be smeared, so such a hop is lifted instead. 0 turns the test off
+    chain_cross_m: float = 0.25e-3
+    chain_bead_m: float = 0.2e-3
     chain_max_dq_rad: float = np.radians(5.0)  # largest joint change across a chained travel
     chain_path_tol_m: float = 0.1e-3   # joint-interpolated midpoint this close to the straight line
     chain_speed_m_s: float = 0.2       # cap on the G-code travel feed on a chained travel
@@ -1093,10 +1098,19 @@ def _travel_heights(xyz: np.ndarray, rows: np.ndarray, run: np.ndarray, cand: np
         return np.zeros(0), np.zeros(0, bool), np.zeros(0, bool)
     pts = xyz[rows]
     coarse = _HeightMap(pts, max(spec.radius_m * 0.5, 1e-4))
-    fine = _HeightMap(pts, max(spec.chain_radius_m * 0.5, 2.5e-5)) if cand.any() else None
     bounds = np.flatnonzero(np.diff(run)) + 1
     run_lo = np.concatenate(([0], bounds))
     run_hi = np.concatenate((bounds, [run.size]))
+    fine = None
+    if cand.any():
+        # the fine map holds the beads, not only their end points: a hop may cross the middle
+        # of a 20 mm infill line
+        cell = max(spec.chain_radius_m * 0.5, 2.5e-5)
+        dense, dense_run = _along_beads(pts, run, cell)
+        fine = _HeightMap(dense, cell)
+        db = np.flatnonzero(np.diff(dense_run)) + 1
+        dense_lo = np.concatenate(([0], db))
+        dense_hi = np.concatenate((db, [dense_run.size]))
     p_end, p_beg = pts[run_hi[:-1] - 1], pts[run_lo[1:]]
     gap = np.linalg.norm(p_beg - p_end, axis=1)
     z_travel = np.zeros(R - 1)
@@ -1108,7 +1122,7 @@ def _travel_heights(xyz: np.ndarray, rows: np.ndarray, run: np.ndarray, cand: np
         p0, p1 = p_end[r], p_beg[r]
         top = max(p0[2], p1[2])
         if fine is not None:
-            fine.add(sl)
+            fine.add(slice(dense_lo[r], dense_hi[r]))
         if cand[r]:
             zc, tc, off = fine.near(p0, p1, spec.chain_radius_m, offsets=True)
             z_ref = p0[2] + tc * (p1[2] - p0[2])
@@ -1118,6 +1132,8 @@ def _travel_heights(xyz: np.ndarray, rows: np.ndarray, run: np.ndarray, cand: np
                 if nn > 0 and n[2] > 0.5 * nn:      # a plane of the layer, not a wall
                     z_ref = z_ref - (off @ n[:2]) / n[2]
             chain[r] = not np.any(zc > z_ref + spec.chain_z_tol_m)
+            if chain[r] and spec.chain_cross_m > 0:
+                chain[r] = not _crosses_bead(zc, tc, off, z_ref, p0, p1, spec, fine.cell)
             if chain[r]:
                 z_travel[r] = top
                 continue
@@ -1129,6 +1145,38 @@ def _travel_heights(xyz: np.ndarray, rows: np.ndarray, run: np.ndarray, cand: np
             top = max(top, float(zn.max()))
         z_travel[r] = top + spec.clearance_m
     return z_travel, direct, chain
+
+
+def _along_beads(pts: np.ndarray, run: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """The runs' knots with points added along each bead (segments inside a run) at most `step`
+    apart in xy, in order, and the run of each."""
+    n = pts.shape[0]
+    inner = np.zeros(n, np.int64)
+    if n > 1:
+        same = run[1:] == run[:-1]
+        length = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1)
+        inner[:-1] = np.where(same, np.maximum(np.ceil(length / step) - 1, 0), 0)
+    cnt = 1 + inner
+    src = np.repeat(np.arange(n), cnt)
+    k = np.arange(src.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    frac = k / cnt[src]
+    nxt = np.minimum(src + 1, n - 1)
+    return pts[src] + frac[:, None] * (pts[nxt] - pts[src]), run[src]
+
+
+def _crosses_bead(zc, tc, off, z_ref, p0, p1, spec: TravelSpec, cell: float) -> bool:
+    """Whether a hop at print height passes over printed material (cells of the fine height map
+    near the hop, tc their parameter along it, off their xy offset from it) that stands less
+    than a bead height below the hop. Cells around the hop's ends are left out: the bead it
+    leaves ends there (and the next starts there)."""
+    length = float(np.linalg.norm(p1[:2] - p0[:2]))
+    # cells are compared by their centres: widen by the half diagonal so that no point within
+    # chain_cross_m escapes (the bead's own end cell stays within the end zones)
+    end = max(spec.chain_cross_m, 0.7072 * cell)
+    along = tc * length
+    over = ((np.hypot(off[:, 0], off[:, 1]) <= spec.chain_cross_m + 0.7072 * cell)
+            & (along > end) & (along < length - end))
+    return bool(np.any(over & (zc > z_ref - spec.chain_bead_m)))
 
 
 def _chain_joints(traj: Trajectory, e_rows: np.ndarray, b_rows: np.ndarray, chain: np.ndarray,

@@ -887,3 +887,24 @@ def test_corner_path_speed_holds_the_feed_on_the_rounded_corner():
     # the same plan on the polyline definition leaves the rounded corner slow instead
     _, rep0 = time_trajectory(traj, LIM, TRAVEL)
     assert rep0.zone_slow_fraction > 0 and rep.cycle_s < rep0.cycle_s
+
+
+@pytest.mark.parametrize("below_mm, chained", [(0.0, False), (0.3, True)])
+def test_a_hop_over_a_fresh_bead_at_print_height_is_lifted(below_mm, chained):
+    """A hop between two lines of a layer that crosses a bead printed earlier in the same layer
+    would drag the nozzle through it at print height: it becomes a lifted travel. The same hop
+    over a bead one layer (0.3 mm) below, more than a bead height under the nozzle, is flown."""
+    z = 0.0003
+    bead = np.array([[0.0, -0.01, z - below_mm * 1e-3], [0.0, 0.01, z - below_mm * 1e-3]])
+    left = np.array([[-0.006, 0.003, z], [-0.002, 0.003, z]])
+    right = np.array([[0.002, 0.003, z], [0.006, 0.003, z]])
+    layers = [0, 1, 1] if below_mm else [1, 1, 1]
+    traj = make_traj([bead, left, right], [0.04] * 3, layers=layers)
+    out, rep = time_trajectory(traj, LIM, TRAVEL)
+    assert bool(rep.chained[1]) is chained
+    hop = np.flatnonzero(out.source_row == 4)[0]         # the right line's start point
+    if chained:
+        assert np.all(out.source_row[hop - 1:hop + 1] >= 0)   # no rows inserted: flown through
+    else:
+        lifted = out.xyz_m[np.flatnonzero(out.source_row == 3)[0]:hop, 2]
+        assert lifted.max() > z + 1e-3                   # above the bead by the clearance

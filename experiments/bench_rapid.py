@@ -21,6 +21,7 @@ from rapid_synth import helix_trajectory  # noqa: E402
 
 from planner.rapid import RapidCell, render_rapid, write_rapid  # noqa: E402
 from planner.rapid_read import parse_module  # noqa: E402
+from planner.reduce import reduce_points  # noqa: E402
 
 CELL = RapidCell(robot_name="IRB 4600-60/2.05", tool_name="tNozzle", tcp_mm=(0, 0, 180),
                  tcp_quat_wxyz=(0.9659258, 0, 0.258819, 0), tool_mass_kg=3.0,
@@ -39,6 +40,12 @@ def main() -> None:
     traj, conf = helix_trajectory(n_runs=n_runs, pts_per_run=args.points // n_runs, seed=0)
     print(f"synthetic trajectory: {len(traj):,} rows ({n_runs} runs) in "
           f"{time.perf_counter() - t0:.2f} s")
+    # point reduction (planner/reduce.py) on the same rows: the stage before timing
+    t0 = time.perf_counter()
+    reduced, rep = reduce_points(traj)
+    print(f"reduce: {rep.targets_before:,} -> {rep.targets_after:,} targets in "
+          f"{time.perf_counter() - t0:.2f} s (max deviation {rep.max_path_dev_mm:.4f} mm, "
+          f"{rep.max_orient_dev_deg:.3f} deg)")
     for mode in args.modes.split(","):
         t0 = time.perf_counter()
         files = render_rapid("bench", traj, CELL, conf, max_lines=args.max_lines, extruder=mode)

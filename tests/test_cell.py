@@ -217,3 +217,32 @@ def test_straight_nozzle_cannot_avoid_the_wrist_singularity():
     ok = reach(replace(cell, tool=load_tool("nozzle_angled30")), p, d, SPINS,
                joint_margin_rad=math.radians(5), wrist_min_rad=math.radians(10))
     assert ok.score_rad.min() > 0
+
+
+def test_rapid_settings_from_the_cell_file_reach_the_program(tmp_path):
+    """ao_scale, the TriggSpeed lags and the load folder come from the cell's [rapid] table."""
+    from planner.pipeline import rapid_cell
+    from planner.rapid import render_rapid
+    from rapid_synth import helix_trajectory
+    _write(tmp_path, TOOL, "mytool.toml")
+    text = GOOD + '\n[rapid]\nao_scale = 2.5\nscale_lag_s = 0.03\nload_dir = "HOME:/prints"\n'
+    cell = load_cell(_write(tmp_path, text))
+    assert cell.rapid == {"ao_scale": 2.5, "scale_lag_s": 0.03, "dip_lag_s": 0.0,
+                          "load_dir": "HOME:/prints"}
+    assert load_cell().rapid["ao_scale"] == 1.0 and load_cell().rapid["load_dir"] == "HOME:"
+    rc = rapid_cell(cell)
+    assert rc.ao_scale == 2.5
+    traj, conf = helix_trajectory(n_runs=3, pts_per_run=40, seed=1)
+    files = render_rapid("p", traj, rc, conf, max_lines=120, load_dir=cell.rapid["load_dir"],
+                         scale_lag_s=cell.rapid["scale_lag_s"], extruder="triggspeed")
+    main = files["p_main.mod"]
+    assert 'CONST string nps_dir := "HOME:/prints/";' in main
+    assert "TriggSpeed nps_off, 0, 0.030, AO_Feed, 0;" in main
+    for bad, msg in (("ao_scale = 0", "ao_scale must be positive"),
+                     ("dip_lag_s = -1", "dip_lag_s must be >= 0"),
+                     ('load_dir = "A\\"B"', "load_dir must be"),
+                     ("speed = 1", "unknown key 'speed'")):
+        path = _write(tmp_path, GOOD + "\n[rapid]\n" + bad + "\n", "bad.toml")
+        with pytest.raises(InputError, match=msg) as e:
+            load_cell(path)
+        assert e.value.path == path and e.value.line == GOOD.count("\n") + 3, (bad, str(e.value))

@@ -1,0 +1,142 @@
+"""Point reduction (planner/reduce.py): fewer targets within the tolerances, exact filament,
+no move shorter than the minimum."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner.reduce import ReduceOptions, move_rate_stats, reduce_points
+from planner.trajectory import Trajectory
+
+DOWN = np.array([0.0, 1.0, 0.0, 0.0])   # tool z = -wobj z
+
+
+def _traj(runs, feed=0.03, e_per_m=33.0, quats=None, e_rates=None):
+    """Runs of points (each: its start point, then extruding rows)."""
+    xyz, ext, run, e = [], [], [], []
+    for r, p in enumerate(runs):
+        xyz.append(p)
+        x = np.ones(len(p), bool)
+        x[0] = False
+        ext.append(x)
+        rr = np.full(len(p), r, np.int32)
+        rr[0] = -1
+        run.append(rr)
+        e.append(np.full(len(p), e_per_m) if e_rates is None else e_rates[r])
+    xyz = np.concatenate(xyz)
+    M = len(xyz)
+    q = np.tile(DOWN, (M, 1)) if quats is None else quats
+    return Trajectory(xyz_m=xyz, quat_wxyz=q, normal=np.tile([0, 0, 1.0], (M, 1)),
+                      tilt_deg=np.zeros(M), q_rad=np.zeros((M, 6)) + np.arange(M)[:, None] * 1e-4,
+                      extrude=np.concatenate(ext), layer=np.zeros(M, np.int32),
+                      run=np.concatenate(run), feed_m_s=np.full(M, feed),
+                      e_per_m=np.concatenate(e), source_row=np.arange(M),
+                      branch=np.zeros(M, np.int8), unreachable=np.zeros(M, np.int8))
+
+
+def _dist_to_polyline(p, poly):
+    """Distance of each point of p to the polyline poly (brute force)."""
+    a, b = poly[:-1], poly[1:]
+    d = b - a
+    t = np.clip(np.einsum("pkj,kj->pk", p[:, None, :] - a[None], d) / np.einsum("kj,kj->k", d, d),
+                0, 1)
+    c = a[None] + t[..., None] * d[None]
+    return np.linalg.norm(p[:, None, :] - c, axis=2).min(axis=1)
+
+
+def _filament(tr):
+    seg = np.r_[0, np.linalg.norm(np.diff(tr.xyz_m, axis=0), axis=1)]
+    return np.bincount(np.maximum(tr.run, 0), weights=np.where(tr.extrude, tr.e_per_m * seg, 0))
+
+
+def test_an_arc_keeps_its_shape_within_the_path_tolerance():
+    R = 0.02
+    ang = np.arange(0, np.pi, 0.1e-3 / R)             # 0.1 mm steps on a 20 mm radius
+    arc = np.stack([R * np.cos(ang), R * np.sin(ang), np.zeros_like(ang)], 1)
+    tr = _traj([arc])
+    out, rep = reduce_points(tr, ReduceOptions(min_move_ms=0))
+    # a chord with sagitta 0.02 mm on R = 20 mm is sqrt(8 R tol) = 1.79 mm: 0.1 mm steps merge
+    # by up to ~17; the alternating passes reach a good part of that
+    assert rep.targets_before == len(arc) and rep.targets_after == len(out)
+    assert len(arc) / len(out) > 6
+    dev = _dist_to_polyline(arc, out.xyz_m)
+    assert dev.max() <= 0.02e-3 + 1e-12
+    assert rep.max_path_dev_mm == pytest.approx(dev.max() * 1e3, rel=1e-6)
+    assert np.array_equal(out.xyz_m[[0, -1]], arc[[0, -1]])       # run ends stay
+    assert np.allclose(_filament(out), _filament(tr), rtol=1e-12)  # the filament is exact
+    # a tighter tolerance keeps more targets
+    out2, _ = reduce_points(tr, ReduceOptions(path_tol_mm=0.005, min_move_ms=0))
+    assert len(out2) > len(out) and _dist_to_polyline(arc, out2.xyz_m).max() <= 0.005e-3 + 1e-12
+
+
+def test_orientation_and_rate_changes_stop_the_merge():
+    x = np.linspace(0, 0.02, 201)                     # a straight 20 mm line, 0.1 mm steps
+    line = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    # the tool axis leans along the line, quadratically (slerp cannot follow it exactly)
+    lean = np.radians(10.0) * (x / 0.02) ** 2
+    quats = np.stack([np.zeros_like(x), np.cos(lean / 2), np.zeros_like(x), np.sin(lean / 2)], 1)
+    e = np.where(x > 0.01, 33.0 * 1.05, 33.0)        # 5 % more filament on the second half
+    tr = _traj([line], quats=quats, e_rates=[e])
+    out, rep = reduce_points(tr, ReduceOptions(min_move_ms=0))
+    assert len(out) < len(tr) / 3
+    # the tool axis the controller interpolates stays within 0.2 deg of every dropped point
+    kept = out.source_row
+    for a, b in zip(kept[:-1], kept[1:]):
+        for j in range(a + 1, b):
+            f = (x[j] - x[a]) / (x[b] - x[a])
+            want = lean[a] + f * (lean[b] - lean[a])  # slerp about one axis is linear in angle
+            assert abs(np.degrees(lean[j] - want)) <= 0.2 + 1e-9
+    assert 0 < rep.max_orient_dev_deg <= 0.2
+    # no merged move spans the rate step: where the richer half starts is a target
+    assert np.flatnonzero(x > 0.01)[0] - 1 in set(kept.tolist())
+    assert np.allclose(_filament(out), _filament(tr), rtol=1e-12)
+    # without the lean and the step the whole line is one move
+    flat, _ = reduce_points(_traj([line]), ReduceOptions(min_move_ms=0))
+    assert len(flat) == 2
+
+
+def test_no_move_shorter_than_the_minimum():
+    """Zigzag infill: 10 mm lines joined by 0.45 mm connectors inside one run, and a run of
+    collinear 0.1 mm steps. At 30 mm/s, 20 ms is 0.6 mm."""
+    pts = []
+    for i in range(6):
+        xs = (0.0, 0.01) if i % 2 == 0 else (0.01, 0.0)
+        pts += [[xs[0], i * 0.45e-3, 0], [xs[1], i * 0.45e-3, 0]]
+    zig = np.array(pts)
+    steps = np.stack([np.linspace(0, 0.005, 51), np.full(51, 0.01), np.zeros(51)], 1)
+    tr = _traj([zig, steps])
+    out, rep = reduce_points(tr, ReduceOptions())
+    seg = np.r_[0, np.linalg.norm(np.diff(out.xyz_m, axis=0), axis=1)]
+    ext = out.extrude
+    # every extruding move lasts at least 20 ms at its (possibly lowered) feed
+    assert np.all(seg[ext] / out.feed_m_s[ext] >= 0.02 - 1e-12)
+    # the connectors keep their corners (no merge could stay within 0.02 mm) and are slowed
+    assert rep.short_moves_slowed == 5
+    assert np.allclose(out.feed_m_s[ext & (seg < 0.5e-3)], 0.45e-3 / 0.02)
+    assert _dist_to_polyline(zig, out.xyz_m[out.run <= 0][:len(zig)]).max() <= 1e-12
+    # the collinear steps merge into one move
+    assert (out.run == 1).sum() == 1
+    assert rep.max_path_dev_mm <= 0.02
+
+
+def test_reduction_is_off_on_request_and_deterministic():
+    R = 0.02
+    ang = np.arange(0, np.pi / 2, 0.1e-3 / R)
+    arc = np.stack([R * np.cos(ang), R * np.sin(ang), np.zeros_like(ang)], 1)
+    tr = _traj([arc, arc + [0, 0, 0.0003]])
+    same, rep = reduce_points(tr, ReduceOptions(enabled=False))
+    assert len(same) == len(tr) and rep.targets_after == rep.targets_before
+    assert np.array_equal(same.feed_m_s, tr.feed_m_s)
+    a, _ = reduce_points(tr)
+    b, _ = reduce_points(tr)
+    assert np.array_equal(a.xyz_m, b.xyz_m) and np.array_equal(a.e_per_m, b.e_per_m)
+
+
+def test_move_rate_statistics():
+    t = np.array([0.0, 0.02, 0.04, 0.05, 0.15])
+    tr = _traj([np.zeros((5, 3)) + np.arange(5)[:, None] * [1e-3, 0, 0]])
+    stats = move_rate_stats(tr.with_timing(t_s=t))
+    assert stats["all"]["moves"] == 4
+    assert stats["all"]["moves_per_s_max"] == pytest.approx(100.0)
+    assert stats["all"]["shortest_move_ms"] == pytest.approx(10.0)
+    assert stats["all"]["moves_per_s_p50"] == pytest.approx(50.0)

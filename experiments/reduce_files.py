@@ -20,14 +20,15 @@ from planner.reduce import ReduceOptions, move_rate_stats
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "gcode"
 
 
-def hops_over_beads(traj, radius_mm: float, bead_mm: float = 0.2, step_mm: float = 0.05) -> int:
+def hops_over_beads(traj, radius_mm: float, bead_mm: float = 0.1, step_mm: float = 0.05) -> int:
     """Chained hops (a non-extruding segment between two extruding ones, flown without a stop)
     whose straight line passes within radius_mm (xy) of material printed before it that stands
     less than bead_mm below the hop, away from the hop's own ends."""
     from scipy.spatial import cKDTree
     ext = np.asarray(traj.extrude, bool)
     xyz = np.asarray(traj.xyz_m) * 1e3
-    hop = np.flatnonzero(~ext[1:-1] & ext[:-2] & ext[2:]) + 1
+    moving = np.asarray(traj.v_m_s) > 1e-6      # flown through, not a stop-and-go travel
+    hop = np.flatnonzero(~ext[1:-1] & ext[:-2] & ext[2:] & moving[:-2]) + 1
     printed = np.flatnonzero(ext)
     tree = cKDTree(xyz[printed, :2])
     n = 0

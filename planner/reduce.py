@@ -33,6 +33,9 @@ from .errors import InputError
 from .trajectory import Trajectory
 
 
+_MIN_FEED_FRACTION = 0.25
+
+
 @dataclass(frozen=True)
 class ReduceOptions:
     path_tol_mm: float = 0.02      # largest distance of a dropped point from the merged move
@@ -198,6 +201,12 @@ def _tolerance_passes(p: _Path, keep: np.ndarray, interior: np.ndarray, opts: Re
     return max_path, max_ori, max_rate
 
 
+def _spread(values: np.ndarray, mask: np.ndarray, fill: float) -> np.ndarray:
+    out = np.full(mask.size, fill)
+    out[mask] = values
+    return out
+
+
 def _short_passes(p: _Path, keep: np.ndarray, interior: np.ndarray, opts: ReduceOptions):
     """Drop an end of a short move where that stays within the tolerances; returns the count."""
     min_s = opts.min_move_ms * 1e-3
@@ -213,10 +222,11 @@ def _short_passes(p: _Path, keep: np.ndarray, interior: np.ndarray, opts: Reduce
         length[1:] = np.linalg.norm(p.xyz[idx[1:]] - p.xyz[idx[:-1]], axis=1)
         short = np.zeros(idx.size, bool)
         short[1:] = length[1:] < p.feed[idx[1:]] * min_s
-        # a short move between two interior targets (kept positions m-1, m)
-        m = np.flatnonzero(short & interior[idx] & np.insert(interior[idx[:-1]], 0, False)
-                           & (prv >= 0) & (nxt >= 0))
-        m = m[(m >= 2) & ((m % 2) == parity)]
+        # a short move (kept positions m-1 -> m) with an interior end that may go
+        can_start = np.insert(interior[idx[:-1]], 0, False) & (np.arange(idx.size) >= 2)
+        can_end = interior[idx] & (nxt >= 0)
+        m = np.flatnonzero(short & (can_start | can_end))
+        m = m[(m % 2) == parity]
         parity ^= 1
         # moves closer than three kept positions may share a row they would both drop or merge
         # across: of each chain of such moves take every other one
@@ -229,8 +239,13 @@ def _short_passes(p: _Path, keep: np.ndarray, interior: np.ndarray, opts: Reduce
             idle += 1
             continue
         # drop the move's start (merged move m-2 -> m) or its end (m-1 -> m+1)
-        d1p, d1o, r1, f1 = p.deviation(idx[m - 2], idx[m])
-        d2p, d2o, r2, f2 = p.deviation(idx[m - 1], idx[m + 1])
+        cs, ce = can_start[m], can_end[m]
+        m2 = np.maximum(m - 2, 0)
+        m1 = np.minimum(m + 1, idx.size - 1)
+        d1p, d1o, r1, f1 = p.deviation(idx[m2[cs]], idx[m[cs]])
+        d2p, d2o, r2, f2 = p.deviation(idx[m[ce] - 1], idx[m1[ce]])
+        d1p, d1o, r1, f1 = (_spread(v, cs, np.inf) for v in (d1p, d1o, r1, f1))
+        d2p, d2o, r2, f2 = (_spread(v, ce, np.inf) for v in (d2p, d2o, r2, f2))
         ok1 = (d1p <= path_tol) & (d1o <= ori_tol) & (r1 <= opts.rate_tol) & (f1 <= opts.rate_tol)
         ok2 = (d2p <= path_tol) & (d2o <= ori_tol) & (r2 <= opts.rate_tol) & (f2 <= opts.rate_tol)
         first = ok1 & (~ok2 | (d1p <= d2p))
@@ -282,8 +297,10 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
     if opts.enabled and opts.min_move_ms > 0:
         length = np.zeros(idx.size)
         length[1:] = np.linalg.norm(np.diff(fields["xyz_m"], axis=0), axis=1)
-        cap = length / (opts.min_move_ms * 1e-3)
-        slow = fields["extrude"] & (cap < fields["feed_m_s"])
+        # not below a quarter of the feed: a move that short (a few um left at a run end)
+        # stays short rather than bring the robot to a crawl inside a bead
+        cap = np.maximum(length / (opts.min_move_ms * 1e-3), _MIN_FEED_FRACTION * fields["feed_m_s"])
+        slow = fields["extrude"] & (cap < fields["feed_m_s"]) & (length > 0)
         slow[0] = False
         capped = int(slow.sum())
         fields["feed_m_s"] = np.where(slow, cap, fields["feed_m_s"])

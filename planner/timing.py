@@ -150,7 +150,7 @@ class TravelSpec:
     # distance of the hop, away from the hop's own ends) less than a bead height below it
     # would be smeared, so such a hop is lifted instead. 0 turns the test off
     chain_cross_m: float = 0.25e-3
-    chain_bead_m: float = 0.2e-3
+    chain_bead_m: float = 0.1e-3       # half a typical layer: same-layer beads, not the layer below
     chain_max_dq_rad: float = np.radians(5.0)  # largest joint change across a chained travel
     chain_path_tol_m: float = 0.1e-3   # joint-interpolated midpoint this close to the straight line
     chain_speed_m_s: float = 0.2       # cap on the G-code travel feed on a chained travel
@@ -1752,7 +1752,8 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
         cand, chain_feed = _chain_joints(traj, lasts[:-1], firsts[1:] - 1, cand, travel, limits)
         if travel.min_move_s > 0:
             hop = np.linalg.norm(traj.xyz_m[firsts[1:] - 1] - traj.xyz_m[lasts[:-1]], axis=1)
-            chain_feed = np.minimum(chain_feed, hop / travel.min_move_s)
+            chain_feed = np.where(hop > 0, np.minimum(chain_feed, hop / travel.min_move_s),
+                                  chain_feed)
         z_all, direct_all, chain = _travel_heights(traj.xyz_m, rows0, run0, cand, travel,
                                                    normal=np.asarray(traj.normal, float)[rows0])
         chain_feed = np.where(chain, chain_feed, 0.0)

@@ -66,6 +66,12 @@ def test_plan_meets_tilt_reach_and_speed(example_plan):
     xyz = np.stack([t["x"], t["y"], t["z"]], 1)
     seg_v = np.linalg.norm(np.diff(xyz, axis=0), axis=1) / dt
     steady = ext[1:] & ext[:-1] & (np.abs(t["v"][1:] - t["v"][:-1]) < 1e-3) & (t["v"][1:] > 5)
+    # ... at the layer's top speed: between two slowed short moves (the point reduction's
+    # minimum move time) a long segment speeds up and slows down again with equal end speeds
+    layer = t["layer"].astype(int)
+    top = np.zeros(layer.max() + 1)
+    np.maximum.at(top, layer[ext], t["v"][ext])
+    steady &= t["v"][1:] >= top[layer[1:]] - 1e-3
     assert steady.sum() > 1000
     assert np.allclose(seg_v[steady], t["v"][1:][steady], rtol=0.01, atol=0.01)
     # joints: inside the limits with the margin, |q5| above the wrist margin while extruding
@@ -196,11 +202,12 @@ def test_rapid_program_replays_the_trajectory(example_plan):
     assert np.degrees(angle).max() <= 0.01
     robot = kin.load_robot(rep["cell"]["robot"])
     q = np.radians(np.stack([t[f"q{k}"] for k in range(1, 7)], 1))
-    # the CSV prints joints to 1e-4 deg: a joint that close to a quadrant boundary (q1 = 0 on the
-    # robot's x axis, q6 = 0 at spin 0) may round to the other quadrant; anywhere else they agree
+    # a joint within 0.01 deg of a quadrant boundary (q1 = 0 on the robot's x axis, q6 = 0 at
+    # spin 0) carries its neighbours' quadrant (and runs under ConfL \Off); anywhere else they
+    # agree
     differ = (mv.conf[cart] != kin.confdata(robot, q[cart]))[:, :3]
     quad = np.degrees(q[cart][:, [0, 3, 5]])
-    on_edge = np.abs(quad - 90.0 * np.round(quad / 90.0)) <= 1e-4
+    on_edge = np.abs(quad - 90.0 * np.round(quad / 90.0)) <= 0.01 + 1e-4
     assert not (differ & ~on_edge).any()
     assert (mv.conf[cart][:, 3] == kin.confdata(robot, q[cart])[:, 3]).all()
     ext = t["extrude"] == 1
@@ -247,7 +254,7 @@ def test_travel_never_dips_into_the_printed_part(example_plan):
     xyz = np.stack([t["x"], t["y"], t["z"]], 1)
     ext = t["extrude"] == 1
     trav = np.flatnonzero(~ext)[1:]
-    assert trav.size > 500
+    assert trav.size > 250          # travel samples are 5 mm apart (20 ms at the travel speed)
     f = np.linspace(0.0, 1.0, 5)
     qi = (q[trav - 1][:, None, :] * (1 - f)[None, :, None] + q[trav][:, None, :] * f[None, :, None])
     tcp = (wobj_inv @ kin.fk(robot, qi.reshape(-1, 6)) @ tool)[:, :3, 3].reshape(-1, f.size, 3) * 1e3
@@ -321,7 +328,9 @@ def test_acc_scale_gives_the_robot_its_real_accelerations(tmp_path):
     assert np.allclose(acc2, 2 * acc1)
     f1 = out[1.0]["metrics"]["timing"]["speed_within_2pct_fraction"]
     f2 = out[2.0]["metrics"]["timing"]["speed_within_2pct_fraction"]
-    assert f2 >= f1 + 0.01
+    # (by less than before the point reduction: the short moves it slows to 20 ms are bound by
+    # that, not by the accelerations)
+    assert f2 >= f1 + 0.002
     assert out[2.0]["metrics"]["timing"]["cycle_s"] < out[1.0]["metrics"]["timing"]["cycle_s"]
 
 

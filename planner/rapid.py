@@ -19,8 +19,9 @@ Which instruction a row gets (row i's segment arrives at row i from row i-1; row
 Extruder modes (signal names from `RapidCell`). Every output change is a trigger on the move's
 own path (`TriggL`), never a `SetAO`/`SetDO` between moves: logical instructions run ahead of
 the robot, so after a fly-by point they would fire while the nozzle is still extruding.
-- "ao": the analog output carries the segment's mean filament rate (e_per_m * length / \\T,
-  mm/s) * ao_scale, so the filament of every segment is exact. It is set by `TriggIO \\Start`
+- "ao": the analog output carries the mean filament rate (e_per_m * length / \\T, mm/s) *
+  ao_scale of each group of segments whose rates share one `ao_step` band, so the filament of
+  every group is exact and no segment is off by more than the step. It is set by `TriggIO \\Start`
   at distance 0 of the move's own path, so the rate changes where the segment starts. Only moves
   whose rounded value differs from the previous segment carry such a trigger; the others are
   plain `MoveL`, so a constant-speed run costs one line per point.
@@ -48,8 +49,16 @@ named by one path string `nps_dir + "STEM_NN.mod"` with `nps_dir` ending in '/' 
 "HOME:/DIR/FILE.MOD" form), the same expression in `StartLoad` and `UnLoad`; the call is ABB's
 documented late binding `%"procname"%` (no module prefix), so every part's procedure has a
 name of its own (`STEM_NN_run`). Tool, wobj, speeddata and the triggdata live in the main module
-(global, not LOCAL) so state carries across parts, which also makes a forced cut inside a run
-(one run longer than the limit) need no extra setup lines.
+(global, not LOCAL) so state carries across parts. A run longer than a module is never cut (the
+motion queue would drain at the re-link and the robot stop with the extruder on): its part grows
+past `max_lines` and a note says so.
+
+Around the motion: a speed-override check at the start (the times and, in ao / do mode, the
+rates hold at 100 % only), an ERROR handler in main that switches the extruder off, and
+`nps_extruder_off` for the controller's STOP event routine. Targets whose axis 1, 4 or 6 lies on
+a quadrant boundary run under `ConfL \\Off` (`steady_confdata`, `_render_rows`). Extruder values
+change only where the rate leaves its `ao_step` band; where a travel meets a bead the zone is at
+most z1.
 """
 from __future__ import annotations
 

@@ -30,10 +30,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .errors import InputError
+from .timing import _slerp  # the same interpolation as the timing stage's travel
 from .trajectory import Trajectory
 
 
-_MIN_FEED_FRACTION = 0.25
+_MIN_FEED_FRACTION = 0.05  # slowed moves keep at least this much of the feed ...
+_MIN_FEED_M_S = 2e-3        # ... and 2 mm/s
+E_RESOLUTION_MM = 1e-5      # filament a G-code's E rounding may move between two segments
 
 
 @dataclass(frozen=True)
@@ -104,19 +107,6 @@ def _axis_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(d, -1.0, 1.0))
 
 
-def _slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:
-    d = np.einsum("ij,ij->i", q0, q1)
-    q1 = np.where(d[:, None] < 0, -q1, q1)
-    d = np.abs(d)
-    th = np.arccos(np.clip(d, -1.0, 1.0))
-    s = np.sin(th)
-    small = s < 1e-9
-    w0 = np.where(small, 1.0 - f, np.sin((1.0 - f) * th) / np.where(small, 1.0, s))
-    w1 = np.where(small, f, np.sin(f * th) / np.where(small, 1.0, s))
-    q = w0[:, None] * q0 + w1[:, None] * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
 class _Path:
     """Arrays of the input rows the deviation tests read."""
 
@@ -153,7 +143,12 @@ class _Path:
         merged = (self.cum_e[b] - self.cum_e[a]) / np.maximum(chord, 1e-12)
         seg_rows, seg_owner, seg_start = _spans(a, b + 1)
         e = self.e_per_m[seg_rows]
-        rel = np.abs(e - merged[seg_owner]) / np.maximum(np.abs(merged[seg_owner]), 1e-12)
+        # a slicer prints E to 5 decimals: on a 0.05 mm segment that rounding alone is a few %
+        # of its filament per mm, which says nothing about the bead; it is allowed for
+        m_s = np.abs(merged[seg_owner])
+        excess = np.maximum(np.abs(e - merged[seg_owner]) * self.seg[seg_rows] - E_RESOLUTION_MM,
+                            0.0)
+        rel = excess / np.maximum(m_s * self.seg[seg_rows], 1e-15)
         rate = np.maximum.reduceat(rel, seg_start)
         fmax = np.maximum.reduceat(self.feed[seg_rows], seg_start)
         fmin = np.minimum.reduceat(self.feed[seg_rows], seg_start)
@@ -297,9 +292,11 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
     if opts.enabled and opts.min_move_ms > 0:
         length = np.zeros(idx.size)
         length[1:] = np.linalg.norm(np.diff(fields["xyz_m"], axis=0), axis=1)
-        # not below a quarter of the feed: a move that short (a few um left at a run end)
+        # not below 5 % of the feed or 2 mm/s: a move that short (a few um left at a run end)
         # stays short rather than bring the robot to a crawl inside a bead
-        cap = np.maximum(length / (opts.min_move_ms * 1e-3), _MIN_FEED_FRACTION * fields["feed_m_s"])
+        floor = np.minimum(np.maximum(_MIN_FEED_FRACTION * fields["feed_m_s"], _MIN_FEED_M_S),
+                           fields["feed_m_s"])
+        cap = np.maximum(length / (opts.min_move_ms * 1e-3), floor)
         slow = fields["extrude"] & (cap < fields["feed_m_s"]) & (length > 0)
         slow[0] = False
         capped = int(slow.sum())

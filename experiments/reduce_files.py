@@ -29,8 +29,15 @@ def hops_over_beads(traj, radius_mm: float, bead_mm: float = 0.1, step_mm: float
     xyz = np.asarray(traj.xyz_m) * 1e3
     moving = np.asarray(traj.v_m_s) > 1e-6      # flown through, not a stop-and-go travel
     hop = np.flatnonzero(~ext[1:-1] & ext[:-2] & ext[2:] & moving[:-2]) + 1
-    printed = np.flatnonzero(ext)
-    tree = cKDTree(xyz[printed, :2])
+    # printed material: every extruding segment sampled every step_mm (a hop may cross the
+    # middle of a long line), each sample tagged with the row that prints it
+    rows = np.flatnonzero(ext[1:]) + 1
+    seg = np.linalg.norm(xyz[rows] - xyz[rows - 1], axis=1)
+    cnt = np.maximum(np.ceil(seg / step_mm), 1).astype(int)
+    owner = np.repeat(rows, cnt)
+    frac = (np.arange(owner.size) - np.repeat(np.cumsum(cnt) - cnt, cnt) + 1) / np.repeat(cnt, cnt)
+    samples = xyz[owner - 1] + frac[:, None] * (xyz[owner] - xyz[owner - 1])
+    tree = cKDTree(samples[:, :2])
     n = 0
     for i in hop:
         p0, p1 = xyz[i - 1], xyz[i]
@@ -41,9 +48,9 @@ def hops_over_beads(traj, radius_mm: float, bead_mm: float = 0.1, step_mm: float
         s = np.arange(end, length - end, step_mm) / length
         pts = p0 + s[:, None] * (p1 - p0)
         for k, near in enumerate(tree.query_ball_point(pts[:, :2], radius_mm)):
-            rows = printed[near]
-            rows = rows[rows < i - 1]
-            if np.any(xyz[rows, 2] > pts[k, 2] - bead_mm):
+            near = np.asarray(near, dtype=np.int64)
+            near = near[owner[near] < i - 1]            # printed before the hop's own run end
+            if np.any(samples[near, 2] > pts[k, 2] - bead_mm):
                 n += 1
                 break
     return n

@@ -1105,7 +1105,7 @@ def _travel_heights(xyz: np.ndarray, rows: np.ndarray, run: np.ndarray, cand: np
     if cand.any():
         # the fine map holds the beads, not only their end points: a hop may cross the middle
         # of a 20 mm infill line
-        cell = max(spec.chain_radius_m * 0.5, 2.5e-5)
+        cell = max(min(spec.chain_radius_m * 0.5, spec.chain_cross_m * 0.4 or np.inf), 2.5e-5)
         dense, dense_run = _along_beads(pts, run, cell)
         fine = _HeightMap(dense, cell)
         db = np.flatnonzero(np.diff(dense_run)) + 1

@@ -387,11 +387,23 @@ def _add_plan(sub) -> None:
                         "toppra's own solver (reference, slower on long paths)")
     t.add_argument("--lift", type=float, default=2.0, metavar="MM",
                    help="travel clearance above the printed part nearby (default 2)")
+    d = p.add_argument_group("point reduction (before timing)")
+    d.add_argument("--path-tol", type=float, default=0.02, metavar="MM",
+                   help="merge targets whose points stay this close to the merged move "
+                        "(default 0.02)")
+    d.add_argument("--orient-tol", type=float, default=0.2, metavar="DEG",
+                   help="... and whose tool orientation stays this close (default 0.2)")
+    d.add_argument("--min-move-ms", type=float, default=20.0, metavar="MS",
+                   help="no move shorter than this at its feed, except at a run end (default 20)")
+    d.add_argument("--no-reduce", action="store_true", help="keep every G-code point as a target")
     r = p.add_argument_group("output")
     r.add_argument("--max-lines", type=int, default=20000,
                    help="RAPID lines per module before the program is split (default 20000)")
     r.add_argument("--extruder", choices=("ao", "triggspeed", "do", "none"), default="ao",
                    help="extruder control in RAPID (default ao)")
+    r.add_argument("--ao-step", type=float, default=0.01, metavar="FRACTION",
+                   help="a new extruder output value only where it changes by more than this "
+                        "(default 0.01)")
     r.add_argument("--no-rapid", action="store_true", help="write no RAPID program")
     r.add_argument("--timings", action="store_true",
                    help="record per-stage seconds in the report (the outputs then differ "
@@ -406,7 +418,10 @@ def _add_plan(sub) -> None:
 def _run_plan(args, console: Console) -> int:
     from .orient import OrientOptions
     from .pipeline import PlanOptions, plan_gcode, write_outputs
+    from .reduce import ReduceOptions
     opts = PlanOptions(
+        reduce=ReduceOptions(path_tol_mm=args.path_tol, orient_tol_deg=args.orient_tol,
+                             min_move_ms=args.min_move_ms, enabled=not args.no_reduce),
         orient=OrientOptions(max_tilt_deg=args.max_tilt, joint_margin_deg=args.joint_margin,
                              wrist_margin_deg=args.wrist_margin, smooth_mm=args.smooth,
                              curve_mm=args.smooth_turn,
@@ -416,7 +431,7 @@ def _run_plan(args, console: Console) -> int:
         tcp_acc_mm_s2=args.tcp_acc, acc_scale=args.acc_scale, corner_speed=args.corner_speed,
         lift_mm=args.lift, max_lines=args.max_lines, timing_solver=args.timing_solver,
         extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops,
-        machine=args.machine)
+        machine=args.machine, ao_step=args.ao_step)
     gcode = Path(args.gcode)
     outdir = Path(args.output) if args.output else gcode.with_name(gcode.stem + "_nps")
     bars: list = []

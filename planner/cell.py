@@ -38,6 +38,7 @@ class Tool:
     cog_m: np.ndarray        # (3,) centre of mass in tool0, m
     description: str = ""
     path: str | None = None
+    collision: tuple = ()    # planner.collision.shapes.Primitive in the TCP frame ([[collision]])
 
 
 @dataclass(frozen=True, eq=False)
@@ -211,7 +212,7 @@ def _read(package: str, kind: str, name_or_path: str, base_dir: Path | None = No
 def load_tool(name_or_path: str, base_dir: Path | None = None) -> Tool:
     """A packaged tool by name (models/tools) or a tool TOML file."""
     doc = _read(_TOOLS_PACKAGE, "tool", name_or_path, base_dir)
-    doc.check_keys(None, {"name", "description", "mass_kg", "cog_mm", "tcp"})
+    doc.check_keys(None, {"name", "description", "mass_kg", "cog_mm", "tcp", "collision"})
     name = doc.get(None, "name", str, default=Path(doc.path).stem)
     mass = float(doc.get(None, "mass_kg", (int, float), required=True))
     if mass < 0:
@@ -220,8 +221,11 @@ def load_tool(name_or_path: str, base_dir: Path | None = None) -> Tool:
     tcp = doc.pose("tcp")
     for a in (tcp, cog):
         a.setflags(write=False)
+    from .collision.shapes import parse_collision
+    shapes = parse_collision(doc.data.get("collision"), doc.path, doc.text)
     return Tool(name=name, tcp=tcp, mass_kg=mass, cog_m=cog,
-                description=doc.get(None, "description", str, default=""), path=doc.path)
+                description=doc.get(None, "description", str, default=""), path=doc.path,
+                collision=shapes)
 
 
 # ---- cells -------------------------------------------------------------------------------------

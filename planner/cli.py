@@ -343,6 +343,12 @@ def _add_plan(sub) -> None:
                    help="TCP acceleration along the path (default 2000)")
     t.add_argument("--lift", type=float, default=2.0, metavar="MM",
                    help="travel clearance above the printed part nearby (default 2)")
+    k = p.add_argument_group("collision")
+    k.add_argument("--clearance", type=float, default=1.0, metavar="MM",
+                   help="smallest distance kept between the tool and the printed part or the bed "
+                        "(0: checked, contact allowed)")
+    k.add_argument("--no-collision", action="store_true",
+                   help="no collision checks (the report says so)")
     r = p.add_argument_group("output")
     r.add_argument("--max-lines", type=int, default=20000,
                    help="RAPID lines per module before the program is split (default 20000)")
@@ -360,8 +366,10 @@ def _add_plan(sub) -> None:
 
 def _run_plan(args, console: Console) -> int:
     from .orient import OrientOptions
+    from .collision import CollisionOptions
     from .pipeline import PlanOptions, plan_gcode, write_outputs
     opts = PlanOptions(
+        collision=CollisionOptions(enabled=not args.no_collision, clearance_mm=args.clearance),
         orient=OrientOptions(max_tilt_deg=args.max_tilt, joint_margin_deg=args.joint_margin,
                              wrist_margin_deg=args.wrist_margin, smooth_mm=args.smooth,
                              curve_mm=args.smooth_turn,
@@ -402,12 +410,15 @@ def _run_plan(args, console: Console) -> int:
         raise InfeasiblePlan(f"{res.travel_problem}; see "
                              f"{outdir / (gcode.stem + '_report.json')}; no RAPID written")
     if not res.feasible:
-        first = o.unreachable[:5]
+        listed = list(o.unreachable) + (list(res.collision.unresolved) if res.collision else [])
+        count = o.unreachable_count + res.collision_count
+        first = listed[:5]
         where = "; ".join(f"point {u['index']} layer {u['layer']} at "
                           f"({', '.join(f'{v:.1f}' for v in u['xyz_mm'])}) mm: {u['reason']}"
+                          + (f" ({u['what']})" if "what" in u else "")
                           for u in first)
-        raise InfeasiblePlan(f"{o.unreachable_count:,} points cannot be reached ({where}"
-                             f"{'; ...' if o.unreachable_count > len(first) else ''}); "
+        raise InfeasiblePlan(f"{count:,} points cannot be reached ({where}"
+                             f"{'; ...' if count > len(first) else ''}); "
                              f"see {outdir / (gcode.stem + '_report.json')}; no RAPID written")
     return EXIT_OK
 

@@ -69,3 +69,10 @@ def write_traj_csv(path: str | os.PathLike, traj: Trajectory, stream: IO | None 
         return
     with atomic_write(path, "wb") as f:
         _write(f, header, n, cols)
+
+
+def write_clearance_csv(stream: IO, clearance_mm: np.ndarray) -> None:
+    """PART_clearance.csv: one `clearance` value (mm) per row of PART_traj.csv, in its order (the
+    collision stage's column; see README "Collision-aware printing")."""
+    c = np.asarray(clearance_mm, dtype=np.float64)
+    _write(stream, "clearance", len(c), lambda a, b: [format_column(c[a:b], 3)])

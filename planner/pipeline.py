@@ -15,6 +15,7 @@ import numpy as np
 from . import kinematics as kin
 from .atomic import StagedOutputs
 from .cell import Cell, load_cell
+from .collision import CollisionOptions, CollisionReport
 from .errors import InfeasiblePlan, InputError
 from .gcode import read_gcode, z_drops
 from .normals import NormalOptions, Normals, estimate_normals
@@ -52,9 +53,11 @@ class PlanOptions:
     extruder: str = "ao"                # ao | triggspeed | do | none
     rapid: bool = True                  # write the RAPID program (feasible plans only)
     fix_z_drops: bool = False           # repair the fork's Z-drop bug while reading
+    collision: CollisionOptions = CollisionOptions()   # --clearance, --no-collision
 
     def validate(self) -> None:
         self.orient.validate()
+        self.collision.validate()
         if self.extruder not in EXTRUDERS:
             raise InputError(f"--extruder must be one of {', '.join(EXTRUDERS)}")
         # `not 0 < x < inf` also refuses NaN, which every comparison lets through
@@ -86,10 +89,17 @@ class PlanResult:
     timing: TimingReport | None
     stage_s: dict = field(default_factory=dict)
     travel_problem: str | None = None   # why a travel between runs cannot be planned
+    collision: CollisionReport | None = None
+    clearance: object = None            # collision.Clearance per trajectory row (None: off)
+
+    @property
+    def collision_count(self) -> int:
+        return self.collision.unresolved_count if self.collision is not None else 0
 
     @property
     def feasible(self) -> bool:
-        return self.orient.unreachable_count == 0 and self.travel_problem is None
+        return (self.orient.unreachable_count == 0 and self.travel_problem is None
+                and self.collision_count == 0)
 
     @property
     def warnings(self) -> list[str]:
@@ -165,13 +175,18 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     traj, orep = plan_orientation(tp, nr, cell, opts.orient, progress=bar("orient"))
     stage_s["orient"] = time.perf_counter() - t
 
+    t = time.perf_counter()
+    traj, crep = _collision_stage(traj, cell, opts)
+    stage_s["collision"] = time.perf_counter() - t
+
     timing = None
     travel_problem = None
-    if orep.unreachable_count == 0:
+    if orep.unreachable_count == 0 and crep.unresolved_count == 0:
         t = time.perf_counter()
         limits, travel = timing_setup(cell, opts)
         try:
             traj, timing = time_trajectory(traj, limits, travel, progress=bar("timing"))
+            traj, timing = _lift_travels(traj, timing, cell, opts, crep, limits, travel)
         except InfeasiblePlan as e:
             # the path is reachable but a move between runs is not: same outcome as unreachable
             # points (exit 3, report, no RAPID), with the reason in the report
@@ -183,9 +198,67 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
             raise InputError(e.message.replace(f" (trajectory row {row})", ""), str(gcode),
                              int(tp.line[traj.source_row[row]])) from e
         stage_s["timing"] = time.perf_counter() - t
+    t = time.perf_counter()
+    clear = _final_clearance(traj, cell, opts, crep)
+    stage_s["collision"] += time.perf_counter() - t
     return PlanResult(gcode=Path(gcode), options=opts, toolpath=tp, normals=nr, cell=cell,
                       trajectory=traj, orient=orep, timing=timing, stage_s=stage_s,
-                      travel_problem=travel_problem)
+                      travel_problem=travel_problem, collision=crep, clearance=clear)
+
+
+# ---- collision (planner/collision): a stage of its own between orientation and timing ----------
+
+def _collision_stage(traj: Trajectory, cell: Cell, opts: PlanOptions):
+    from .collision import check_and_avoid
+    o = opts.orient
+    lo = cell.robot.lower_rad + np.radians(o.joint_margin_deg)
+    hi = cell.robot.upper_rad - np.radians(o.joint_margin_deg)
+    wrist = np.radians(o.wrist_margin_deg)
+
+    def joint_ok(q):
+        return np.all((q >= lo) & (q <= hi), axis=1) & (np.abs(q[:, 4]) >= wrist)
+    traj, crep, _ = check_and_avoid(traj, cell, opts.collision,
+                                    lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
+                                    o.max_tilt_deg, joint_ok)
+    return traj, crep
+
+
+def _lift_travels(traj, timing, cell, opts, crep, limits, travel):
+    """Travels whose tool body comes under the clearance fly again, higher (twice at most)."""
+    from dataclasses import replace as _replace
+    from .collision import final_clearance
+    c = opts.collision
+    if not c.enabled or not cell.tool.collision:
+        return traj, timing
+    lift = opts.lift_mm
+    for _ in range(2):
+        clear = final_clearance(traj, cell, c)
+        travel_rows = traj.source_row < 0
+        short = clear.distance_m[travel_rows] * 1e3
+        if not short.size or short.min() >= c.clearance_mm:
+            break
+        lift += c.clearance_mm - float(short.min()) + 1.0
+        crep.travel_lift_mm = lift
+        traj, timing = time_trajectory(_untimed(traj), limits,
+                                       _replace(travel, clearance_m=lift * 1e-3))
+    return traj, timing
+
+
+def _untimed(traj: Trajectory) -> Trajectory:
+    """The extrusion rows of a timed trajectory, as the orientation stage gave them."""
+    keep = traj.source_row >= 0
+    fields = {k: getattr(traj, k)[keep] for k in ("xyz_m", "quat_wxyz", "normal", "tilt_deg",
+                                                  "q_rad", "extrude", "layer", "run", "feed_m_s",
+                                                  "e_per_m", "source_row", "branch",
+                                                  "unreachable")}
+    return Trajectory(**fields)
+
+
+def _final_clearance(traj, cell, opts, crep):
+    from .collision import final_clearance, summarise
+    clear = final_clearance(traj, cell, opts.collision)
+    summarise(crep, traj, clear)
+    return clear
 
 
 # ---- outputs -----------------------------------------------------------------------------------
@@ -235,6 +308,9 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
     metrics = {"normal_corrections": int(res.normals.corrected),
                "layers": int(res.toolpath.n_layers), "runs": int(res.toolpath.n_runs),
                "orient": orient}
+    if res.collision is not None:
+        metrics["collision"] = collision_metrics(res.collision)
+        unreachable = list(unreachable) + list(res.collision.unresolved)
     dips = None
     if res.timing is not None:
         tr = res.timing
@@ -273,6 +349,20 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
     return report, arrays
 
 
+def collision_metrics(c: CollisionReport) -> dict:
+    """The collision stage's figures for the report (its unresolved rows go to `unreachable`)."""
+    out = asdict(c)
+    out.pop("unresolved")
+    out.pop("stage_s")
+    out["unresolved_count"] = c.unresolved_count
+    out["checked"] = bool(c.enabled and c.rows_checked > 0)
+    out["definition"] = ("clearance: smallest distance (mm) from the tool's [[collision]] shapes "
+                         "to the beads printed up to that row and to the bed (z = 0); while "
+                         "printing the nozzle within tip_exclude_mm of the tip is left out; "
+                         "distances to the part above cap_mm are reported as cap_mm")
+    return out
+
+
 def write_outputs(res: PlanResult, outdir: str | Path, stem: str | None = None,
                   deterministic: bool = True) -> list[Path]:
     """Write PART.csv, PART_traj.csv, the RAPID program (feasible plans), the report JSON and HTML;
@@ -300,6 +390,10 @@ def write_outputs(res: PlanResult, outdir: str | Path, stem: str | None = None,
             write_points_csv(None, res.toolpath.xyz_mm[nr.rows], nr.normal, stream=f)
         with staged.open(outdir / f"{stem}_traj.csv", "wb") as f:
             write_traj_csv(None, res.trajectory, stream=f)
+        if res.clearance is not None:
+            from .export import write_clearance_csv
+            with staged.open(outdir / f"{stem}_clearance.csv", "wb") as f:
+                write_clearance_csv(f, res.clearance.distance_m * 1e3)
         for name in sorted(rapid_files):
             with staged.open(outdir / name) as f:
                 f.write(rapid_files[name])

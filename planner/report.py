@@ -649,6 +649,19 @@ def _summary_rows(r: Mapping) -> list[tuple[str, str, str]]:
     d = m.get("normal_deviation_deg") or {}
     add("Deviation from normal max / p95", f"{_fmt(d.get('max'))}° / {_fmt(d.get('p95'))}°")
     add("Normal corrections", _fmt(m.get("normal_corrections")))
+    c = m.get("collision")
+    if c is not None:
+        if not c.get("enabled"):
+            add("Collision", "not checked (--no-collision)", "warn")
+        elif not c.get("checked"):
+            add("Collision", "not checked (the tool has no [[collision]] shapes)", "warn")
+        else:
+            under = int(c.get("rows_under_clearance") or 0)
+            add("Clearance min / p1",
+                f"{_fmt(c.get('min_clearance_mm'), 3)} / {_fmt(c.get('p1_clearance_mm'), 3)} mm "
+                f"(limit {_fmt(c.get('clearance_mm'))} mm; {_fmt(under)} rows under; "
+                f"{_fmt(c.get('points_moved'))} points moved by avoidance)",
+                "ok" if under == 0 else "bad")
     jm, need = m.get("joint_margin_min_deg"), lim.get("joint_margin_deg")
     state = "" if jm is None or need is None else ("ok" if jm >= need - 1e-6 else "bad")
     per = ", ".join(f"J{k + 1} {_fmt(v, 1)}" for k, v in enumerate(m.get("joint_margin_deg") or []))
@@ -785,6 +798,7 @@ def render_html(report: Mapping, arrays: ReportArrays | None = None, *,
             + "".join(f'<canvas id="j{k}" class="plot" width="400" height="220"></canvas>' for k in range(1, 7))
             + "</div></section>",
         ]
+    parts.append(_clearance_section((r.get("metrics") or {}).get("collision")))
     parts.append(f'<section><h2>Unreachable points</h2><p class="note">{_fmt(un.get("count", 0))} '
                  f'unreachable; {_fmt(len(un_rows))} listed here, {_fmt(un.get("listed", 0))} in the '
                  'JSON report.</p>')
@@ -801,6 +815,38 @@ def render_html(report: Mapping, arrays: ReportArrays | None = None, *,
     parts += [f'<script type="application/json" id="nps-data">{blob}</script>',
               f"<script>{js}</script></body></html>\n"]
     return "".join(parts)
+
+
+def _clearance_section(c: Mapping | None) -> str:
+    """Per-layer minimum clearance as an inline SVG bar chart, the limit as a red line."""
+    if not c or not c.get("enabled") or not c.get("per_layer_min_mm"):
+        return ""
+    vals = [v for v in c["per_layer_min_mm"]]
+    cap = float(c.get("cap_mm") or 1.0)
+    limit = float(c.get("clearance_mm") or 0.0)
+    finite = [v for v in vals if v is not None]
+    lo = min(0.0, min(finite)) if finite else 0.0
+    w, h, pad = 1240, 220, 30
+    bw = (w - 2 * pad) / max(1, len(vals))
+    y = lambda v: pad + (h - 2 * pad) * (cap - v) / max(cap - lo, 1e-9)  # noqa: E731
+    bars = []
+    for i, v in enumerate(vals):
+        if v is None:
+            continue
+        top, base = (y(v), y(lo)) if v >= lo else (y(lo), y(lo))
+        colour = "#c0392b" if v < limit else "#2e86c1"
+        bars.append(f'<rect x="{pad + i * bw:.1f}" y="{top:.1f}" width="{max(bw - 1, 1):.1f}" '
+                    f'height="{max(base - top, 0.5):.1f}" fill="{colour}">'
+                    f'<title>layer {i}: {v:.3f} mm</title></rect>')
+    line = (f'<line x1="{pad}" x2="{w - pad}" y1="{y(limit):.1f}" y2="{y(limit):.1f}" '
+            f'stroke="#c0392b" stroke-dasharray="6 4"/>')
+    labels = (f'<text x="{pad}" y="{pad - 8}" font-size="12">{cap:g} mm (cap)</text>'
+              f'<text x="{pad}" y="{h - 8}" font-size="12">{lo:g} mm; layer 0 left, '
+              f'{len(vals) - 1} right</text>')
+    return ('<section><h2>Clearance per layer</h2><p class="note">Smallest distance from the tool '
+            'to the printed part or the bed in each layer (mm); red: under the clearance '
+            f'({limit:g} mm, dashed).</p><svg width="{w}" height="{h}" class="plot wide" '
+            f'xmlns="http://www.w3.org/2000/svg">{"".join(bars)}{line}{labels}</svg></section>')
 
 
 def write_report_html(path: str | os.PathLike, report: Mapping, arrays: ReportArrays | None = None,

@@ -18,8 +18,9 @@ REACH_TILT = 2          # no orientation within --max-tilt reaches it
 REACH_JOINT_LIMIT = 3   # reachable only beyond a joint limit (with margin)
 REACH_WRIST = 4         # reachable only with |q5| under the wrist margin
 REACH_BRANCH = 5        # no single IK branch serves the whole extrusion run
+REACH_COLLISION = 6     # no orientation keeps the tool clear of the part and the bed
 REACH_REASONS = ("ok", "position out of reach", "tilt above limit", "joint limit",
-                 "wrist singularity", "branch change inside run")
+                 "wrist singularity", "branch change inside run", "collision")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,204 @@
+"""Collision stage: tool shapes from TOML, clearance against an independent brute force, avoidance
+on a dome whose rim meets the bed, and a part nothing can clear (exit 3, reason collision)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import collision_parts as cp  # noqa: E402
+
+from planner.cell import load_cell, load_tool  # noqa: E402
+from planner.collision import (CollisionOptions, TimeForest, bead_samples, clearance,  # noqa: E402
+                               tool_shapes)
+from planner.collision.stage import printing_rows  # noqa: E402
+from planner.errors import InputError  # noqa: E402
+from planner.kinematics import quat_to_matrix  # noqa: E402
+from planner.orient import OrientOptions, plan_orientation  # noqa: E402
+from planner.pipeline import PlanOptions, _collision_stage  # noqa: E402
+
+
+# ---- brute force: dense samples over the surface of each shape ---------------------------------
+
+def _surface_points(p, step=0.15e-3):
+    """Points on the surface of a primitive (its own frame), about `step` apart."""
+    s = p.size_m
+    out = []
+    if p.shape == "box":
+        h = s / 2
+        for k in range(3):
+            i, j = [a for a in range(3) if a != k]
+            u = np.arange(-h[i], h[i] + 1e-12, step)
+            v = np.arange(-h[j], h[j] + 1e-12, step)
+            U, V = np.meshgrid(u, v, indexing="ij")
+            for sign in (-1, 1):
+                pts = np.zeros((U.size, 3))
+                pts[:, i], pts[:, j], pts[:, k] = U.ravel(), V.ravel(), sign * h[k]
+                out.append(pts)
+        return np.concatenate(out)
+    if p.shape == "sphere":
+        n = int(4 * np.pi * s[0] ** 2 / step ** 2) + 100
+        g = np.arange(n) + 0.5
+        phi, th = np.arccos(1 - 2 * g / n), np.pi * (1 + 5 ** 0.5) * g
+        return s[0] * np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
+    length = s[-1]
+    r0, r1 = (s[0], s[0]) if p.shape != "cone" else (s[0], s[1])
+    zs = np.arange(0.0, length + 1e-12, step)
+    for z in zs:            # side: rings
+        r = r0 + (r1 - r0) * z / length
+        th = np.linspace(0, 2 * np.pi, max(8, int(2 * np.pi * r / step)), endpoint=False)
+        out.append(np.stack([r * np.cos(th), r * np.sin(th), np.full_like(th, -z)], 1))
+    for z, r in ((0.0, r0), (length, r1)):    # caps (capsule: hemispheres)
+        if p.shape == "capsule":
+            n = int(2 * np.pi * r ** 2 / step ** 2) + 50
+            g = np.arange(n) + 0.5
+            phi, th = np.arccos(1 - g / n), np.pi * (1 + 5 ** 0.5) * g
+            hemi = r * np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
+            out.append(hemi if z == 0 else hemi * [1, 1, -1] + [0, 0, -z])
+            continue
+        for rr in np.arange(0.0, r + 1e-12, step):
+            th = np.linspace(0, 2 * np.pi, max(1, int(2 * np.pi * rr / step)), endpoint=False)
+            out.append(np.stack([rr * np.cos(th), rr * np.sin(th), np.full_like(th, -z)], 1))
+    return np.concatenate(out)
+
+
+def _brute(prims, names, xyz, quat, beads, up_to_row, cap):
+    """min over shapes of (distance from surface samples to bead centres - bead radius), and the
+    lowest surface point over the bed. A shape whose bounding sphere stays farther than the cap
+    from every bead is only checked against the bed (it cannot bring the answer under the cap)."""
+    from scipy.spatial import cKDTree
+    R = quat_to_matrix(quat)
+    past = beads.row <= up_to_row
+    tree = cKDTree(beads.xyz_m[past]) if past.any() else None
+    rad = beads.radius_m[past]
+    best = np.inf
+    for p in prims:
+        c, r = p.bounding_sphere()
+        far = tree is None or tree.query(R @ c + xyz)[0] - r - rad.max() > cap
+        pts = _surface_points(p, 0.5e-3 if far else 0.14e-3) @ p.rotation.T + p.position_m
+        w = pts @ R.T + xyz
+        best = min(best, float(w[:, 2].min()))
+        if not far:
+            d, i = tree.query(w, k=2)
+            best = min(best, float((d - rad[i]).min()))
+    return best
+
+
+@pytest.fixture(scope="module")
+def dome():
+    cell = load_cell()
+    tp, nr = cp.dome_on_bed(layers=2, diameter=40.0, R=26.0, spacing_mm=4.0)
+    traj, orep = plan_orientation(tp, nr, cell, OrientOptions(max_tilt_deg=40))
+    return cell, traj
+
+
+def test_tool_shapes_load_and_bad_keys_name_file_and_line(tmp_path):
+    tool = load_tool("nozzle_angled30")
+    names = [p.name for p in tool.collision]
+    assert names[:4] == ["nozzle", "heater block", "heat sink", "extruder"]
+    heater = tool.collision[1]
+    assert heater.shape == "box" and np.allclose(heater.size_m, [0.02, 0.02, 0.01])
+    assert np.allclose(heater.position_m, [0, 0, -0.01])
+    text = Path(tool.path).read_text()
+    bad = tmp_path / "t.toml"
+    bad.write_text(text.replace('shape = "box"', 'shape = "pyramid"', 1))
+    with pytest.raises(InputError) as e:
+        load_tool(str(bad))
+    assert e.value.path == str(bad) and "shape" in e.value.message
+    assert bad.read_text().splitlines()[e.value.line - 1].strip().startswith("shape")
+    bad.write_text(text.replace("size_mm = [20.0, 20.0, 10.0]", "size_mm = [20.0, 10.0]", 1))
+    with pytest.raises(InputError) as e:
+        load_tool(str(bad))
+    assert "size_mm" in e.value.message and "size_mm" in bad.read_text().splitlines()[e.value.line - 1]
+
+
+def test_clearance_matches_brute_force_on_random_poses(dome):
+    cell, traj = dome
+    opts = CollisionOptions()
+    shapes = tool_shapes(cell, opts)
+    beads = bead_samples(traj)
+    forest = TimeForest(beads, block=256)     # small blocks: several trees per query
+    rng = np.random.default_rng(7)
+    cap = 3.0e-3
+    K = 16
+    rows = np.sort(rng.choice(np.arange(len(traj) // 3, len(traj)), K, replace=False))
+    # random orientations within 60 deg of vertical, tips 0.5 .. 4 mm above a printed point
+    axis = rng.normal(size=(K, 3)) * [0.6, 0.6, 0.0] + [0, 0, -1.0]
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    spin = rng.uniform(-np.pi, np.pi, K)
+    from planner.cell import tool_rotations
+    from planner.kinematics import matrix_to_quat
+    Rm = np.stack([tool_rotations(axis[k:k + 1], spin[k:k + 1])[0, 0] for k in range(K)])
+    quat = matrix_to_quat(Rm)
+    xyz = traj.xyz_m[rows] + rng.uniform(0.5e-3, 4e-3, (K, 1)) * [0, 0, 1]
+    printing = np.zeros(K, bool)              # whole tool, cone tip included
+    got = clearance(xyz, quat, rows, printing, shapes, beads, forest, cap).distance_m
+    want = np.array([_brute(shapes.whole, shapes.names, xyz[k], quat[k], beads, rows[k], cap)
+                     for k in range(K)])
+    near = (want > 0) & (want < cap - 1e-4)
+    assert near.sum() >= K // 4               # the poses do come close to the part
+    assert np.abs(got[near] - want[near]).max() < 0.1e-3
+    # in contact the surface samples only see the contact (>= -bead radius); the shape's own
+    # signed distance goes on to the depth
+    touch = want <= 0
+    assert touch.sum() >= 2 and np.all(got[touch] <= want[touch] + 0.1e-3)
+    assert np.all(got[want >= cap] >= cap - 0.1e-3)
+
+
+def test_dome_meeting_the_bed_plans_without_touching_it(dome):
+    cell, traj = dome
+    opts = PlanOptions(collision=CollisionOptions(clearance_mm=0.0))
+    out, rep = _collision_stage(traj, cell, opts)
+    assert rep.under_before_mm["min"] < -1.0          # the plain plan drives into the bed
+    assert rep.unresolved_count == 0 and rep.points_moved > 0
+    shapes = tool_shapes(cell, opts.collision)
+    beads = bead_samples(out)
+    c = clearance(out.xyz_m, out.quat_wxyz, np.arange(len(out)), printing_rows(out), shapes,
+                  beads, TimeForest(beads), 1e-3)
+    assert c.distance_m.min() >= -1e-9
+    assert np.all(out.tilt_deg <= 40 + 1e-6)
+
+
+def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
+    """A tool with a 40 mm radius plate 1.6 mm up the nozzle over a first layer: it stays 1.9 mm
+    off the bed, any lean brings one side lower, and a spin changes nothing, so a 2.5 mm
+    clearance cannot be kept; the CLI exits 3 and lists the points with reason collision."""
+    gcode = tmp_path / "flat.gcode"
+    lines = ["G21", "G90", "M83", "G1 Z0.3 F600", "G1 X100 Y100 F3000"]
+    lines += [f"G1 X{100 + k} Y100 E0.05 F1200" for k in range(1, 11)]
+    gcode.write_text("\n".join(lines) + "\n")
+    tool = Path(load_tool("nozzle_straight").path).read_text()
+    tool += ('\n[[collision]]\nname = "skirt plate"\nshape = "cylinder"\n'
+             'size_mm = [40.0, 1.0]\nposition_mm = [0.0, 0.0, -1.6]\n'
+             'quaternion_wxyz = [1.0, 0.0, 0.0, 0.0]\n')
+    tfile = tmp_path / "tool.toml"
+    tfile.write_text(tool)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "planner", "plan", str(gcode), "-o", str(out),
+                        "--tool", str(tfile), "-q", "--clearance", "2.5"], capture_output=True,
+                       text=True)
+    assert r.returncode == 3, r.stderr
+    assert "collision" in r.stderr and "skirt plate vs bed" in r.stderr
+    rep = json.loads((out / "flat_report.json").read_text())
+    pts = rep["unreachable"]["points"]
+    assert pts and all(p["reason"] == "collision" for p in pts)
+    assert all("skirt plate" in p["what"] for p in pts)
+    assert not list(out.glob("*.mod"))
+    clear = (out / "flat_clearance.csv").read_text().splitlines()
+    traj_rows = (out / "flat_traj.csv").read_text().splitlines()
+    assert clear[0] == "clearance" and len(clear) == len(traj_rows)
+    # --no-collision: the same plan goes through and the report says it was not checked
+    out = tmp_path / "off"
+    r = subprocess.run([sys.executable, "-m", "planner", "plan", str(gcode), "-o", str(out),
+                        "--tool", str(tfile), "-q", "--clearance", "2.5", "--no-collision"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((out / "flat_report.json").read_text())
+    assert rep["metrics"]["collision"]["enabled"] is False
+    assert "not checked" in (out / "flat_report.html").read_text()
+    assert not (out / "flat_clearance.csv").exists()

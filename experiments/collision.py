@@ -1,0 +1,99 @@
+"""Collision stage on sample files and analytic parts: clearance before and after avoidance, points
+adjusted, extra deviation from the normal, seconds (orientation vs collision stage).
+
+usage: python experiments/collision.py [--data DIR] [--max-points N] [--clearance MM] [--md OUT]
+Files with more extrusion points than --max-points are listed as skipped (the check costs far more
+than the budget on big files; see README "Collision-aware printing").
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from planner.cell import load_cell  # noqa: E402
+from planner.collision import CollisionOptions  # noqa: E402
+from planner.gcode import read_gcode  # noqa: E402
+from planner.normals import estimate_normals  # noqa: E402
+from planner.orient import OrientOptions, plan_orientation  # noqa: E402
+from planner.pipeline import PlanOptions, _collision_stage  # noqa: E402
+
+
+def analytic_parts():
+    import collision_parts as cp
+    return {"dome meeting the bed (80 mm, R 50)": cp.dome_on_bed(layers=1),
+            "bowl (r 30, R 45)": cp.bowl(layers=1),
+            "wall beside a 35 deg slope": cp.wall_beside_slope(height=20.0, layers=1)}
+
+
+def run(name, tp, nr, cell, clearance_mm):
+    oo = OrientOptions(max_tilt_deg=40)
+    t = time.perf_counter()
+    traj, orep = plan_orientation(tp, nr, cell, oo)
+    t_orient = time.perf_counter() - t
+    t = time.perf_counter()
+    out, rep = _collision_stage(traj, cell, PlanOptions(
+        orient=oo, collision=CollisionOptions(clearance_mm=clearance_mm)))
+    t_coll = time.perf_counter() - t
+    from planner.collision import final_clearance
+    after = final_clearance(out, cell, CollisionOptions(clearance_mm=clearance_mm))
+    d = after.distance_m * 1e3
+    return {"part": name, "points": len(traj),
+            "min before mm": rep.under_before_mm["min"], "rows under before": rep.under_before_mm["rows"],
+            "min after mm": float(d.min()), "rows under after": int((d < clearance_mm - 1e-9).sum()),
+            "moved": rep.points_moved, "by spin": rep.moved_by_spin, "by lean": rep.moved_by_lean,
+            "extra dev mean deg": rep.extra_deviation_mean_deg,
+            "extra dev max deg": rep.extra_deviation_max_deg,
+            "unresolved": rep.unresolved_count,
+            "first unresolved": rep.unresolved[0]["what"] if rep.unresolved else "",
+            "orient s": t_orient, "collision s": t_coll}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "gcode" / "public"))
+    ap.add_argument("--max-points", type=int, default=6000)
+    ap.add_argument("--clearance", type=float, default=1.0)
+    ap.add_argument("--md", help="write the table as Markdown here")
+    a = ap.parse_args()
+    cell = load_cell()
+    rows, skipped = [], []
+    for name, (tp, nr) in analytic_parts().items():
+        rows.append(run(name, tp, nr, cell, a.clearance))
+        print(rows[-1], flush=True)
+    data = Path(a.data)
+    for f in sorted(data.glob("*.gcode")) if data.is_dir() else []:
+        tp = read_gcode(f)
+        n = int(len(tp.extrusion_points()))
+        if n > a.max_points:
+            skipped.append(f"{f.name} ({n:,} points)")
+            continue
+        try:
+            nr = estimate_normals(tp)
+            rows.append(run(f.name, tp, nr, cell, a.clearance))
+        except Exception as e:  # noqa: BLE001 - a file the planner refuses is a row too
+            skipped.append(f"{f.name} ({type(e).__name__}: {e})")
+            continue
+        print(rows[-1], flush=True)
+    cols = list(rows[0]) if rows else []
+    fmt = lambda v: f"{v:.2f}" if isinstance(v, float) else str(v)  # noqa: E731
+    md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    md += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
+    if skipped:
+        md.append("")
+        md.append("Skipped: " + "; ".join(skipped))
+    text = "\n".join(md) + "\n"
+    print(text)
+    if a.md:
+        Path(a.md).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

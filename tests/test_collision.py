@@ -165,9 +165,10 @@ def test_dome_meeting_the_bed_plans_without_touching_it(dome):
 
 
 def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
-    """A tool with a 40 mm radius plate 1.6 mm up the nozzle over a first layer: it stays 1.9 mm
-    off the bed, any lean brings one side lower, and a spin changes nothing, so a 2.5 mm
-    clearance cannot be kept; the CLI exits 3 and lists the points with reason collision."""
+    """A first layer under a tool with a 40 mm radius plate 1.6 mm up the nozzle and a 2.5 mm
+    clearance: the nozzle cone stays 1.4 mm over its neighbour bead, any lean brings the plate
+    lower on one side and a spin changes nothing, so nothing clears; the CLI exits 3 and lists
+    the points with reason collision and what is nearest."""
     gcode = tmp_path / "flat.gcode"
     lines = ["G21", "G90", "M83", "G1 Z0.3 F600", "G1 X100 Y100 F3000"]
     lines += [f"G1 X{100 + k} Y100 E0.05 F1200" for k in range(1, 11)]
@@ -179,23 +180,23 @@ def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
     tfile = tmp_path / "tool.toml"
     tfile.write_text(tool)
     out = tmp_path / "out"
-    r = subprocess.run([sys.executable, "-m", "planner", "plan", str(gcode), "-o", str(out),
-                        "--tool", str(tfile), "-q", "--clearance", "2.5"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "planner", "-q", "plan", str(gcode), "-o", str(out),
+                        "--tool", str(tfile), "--clearance", "2.5"], capture_output=True,
                        text=True)
     assert r.returncode == 3, r.stderr
-    assert "collision" in r.stderr and "skirt plate vs bed" in r.stderr
+    assert "collision (nozzle vs" in r.stderr
     rep = json.loads((out / "flat_report.json").read_text())
     pts = rep["unreachable"]["points"]
     assert pts and all(p["reason"] == "collision" for p in pts)
-    assert all("skirt plate" in p["what"] for p in pts)
+    assert all(" vs " in p["what"] and p["clearance_mm"] < 2.5 for p in pts)
     assert not list(out.glob("*.mod"))
     clear = (out / "flat_clearance.csv").read_text().splitlines()
     traj_rows = (out / "flat_traj.csv").read_text().splitlines()
     assert clear[0] == "clearance" and len(clear) == len(traj_rows)
     # --no-collision: the same plan goes through and the report says it was not checked
     out = tmp_path / "off"
-    r = subprocess.run([sys.executable, "-m", "planner", "plan", str(gcode), "-o", str(out),
-                        "--tool", str(tfile), "-q", "--clearance", "2.5", "--no-collision"],
+    r = subprocess.run([sys.executable, "-m", "planner", "-q", "plan", str(gcode), "-o", str(out),
+                        "--tool", str(tfile), "--clearance", "2.5", "--no-collision"],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     rep = json.loads((out / "flat_report.json").read_text())

@@ -5,6 +5,7 @@ Exit codes (DESIGN.md): 0 ok, 2 bad input or options, 3 infeasible plan.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 import traceback
@@ -341,6 +342,9 @@ def _add_plan(sub) -> None:
                         "(path: the polyline speed then exceeds the feed inside corner zones)")
     t.add_argument("--tcp-acc", type=float, default=2000.0, metavar="MM_S2",
                    help="TCP acceleration along the path (default 2000)")
+    t.add_argument("--timing-solver", choices=("reachability", "toppra"), default="reachability",
+                   help="TOPP-RA on the runs: the vectorised reachability pass (default) or "
+                        "toppra's own solver (reference, slower on long paths)")
     t.add_argument("--lift", type=float, default=2.0, metavar="MM",
                    help="travel clearance above the printed part nearby (default 2)")
     k = p.add_argument_group("collision")
@@ -377,7 +381,7 @@ def _run_plan(args, console: Console) -> int:
         normals=_normal_options(args), cell=args.cell, robot=args.robot, tool=args.tool,
         speed_mm_s=args.speed, speed_scale=args.speed_scale, vel_scale=args.vel_scale,
         tcp_acc_mm_s2=args.tcp_acc, acc_scale=args.acc_scale, corner_speed=args.corner_speed,
-        lift_mm=args.lift, max_lines=args.max_lines,
+        lift_mm=args.lift, max_lines=args.max_lines, timing_solver=args.timing_solver,
         extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops)
     gcode = Path(args.gcode)
     outdir = Path(args.output) if args.output else gcode.with_name(gcode.stem + "_nps")
@@ -453,14 +457,47 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for add in _COMMANDS:
         add(sub)
+    # the common flags work after the command too (`nps plan x.gcode -q`); SUPPRESS keeps the
+    # value given before the command when the command's parser does not see the flag
+    for sp in sub.choices.values():
+        sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                        help="no progress or info messages")
+        sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show tracebacks")
     return p
+
+
+_NEGATIVE = re.compile(r"^-\.?\d")
+
+
+def _join_negative_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """`--place -1200,0` as `--place=-1200,0`: argparse takes a value that starts with '-' and is
+    not a plain number (a comma list) for an option, and the option then misses its value."""
+    takes_value = set()
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    for sp in [parser] + [c for a in subs for c in a.choices.values()]:
+        for a in sp._actions:
+            if a.option_strings and a.nargs != 0:
+                takes_value.update(o for o in a.option_strings if o.startswith("--"))
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in takes_value and i + 1 < len(argv) and _NEGATIVE.match(argv[i + 1]):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     try:
-        args = build_parser().parse_args(argv)
+        parser = build_parser()
+        args = parser.parse_args(_join_negative_values(parser, argv))
         if not getattr(args, "func", None):
             build_parser().print_help(sys.stderr)
             return EXIT_INPUT

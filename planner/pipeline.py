@@ -30,6 +30,7 @@ ProgressFactory = Optional[Callable[[str], Progress]]
 
 EXTRUDERS = ("ao", "triggspeed", "do", "none")
 CORNER_SPEEDS = ("polyline", "path")
+TIMING_SOLVERS = ("reachability", "toppra")
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,9 @@ class PlanOptions:
     # feed inside corner zones)
     corner_speed: str = "polyline"
     lift_mm: float = 2.0                # travel clearance above the printed part nearby
+    # TOPP-RA on the runs: the vectorised reachability pass, or toppra's own solver (the
+    # reference implementation: the same constraints, much slower on long paths)
+    timing_solver: str = "reachability"
     max_lines: int = 20000              # RAPID lines per module before splitting
     extruder: str = "ao"                # ao | triggspeed | do | none
     rapid: bool = True                  # write the RAPID program (feasible plans only)
@@ -67,8 +71,13 @@ class PlanOptions:
                 raise InputError(f"{flag} must be a positive number, not {getattr(self, name)}")
         if self.speed_mm_s is not None and not 0 < self.speed_mm_s < np.inf:
             raise InputError(f"--speed must be a positive number, not {self.speed_mm_s}")
+        if self.speed_mm_s is not None and self.speed_scale != 1.0:
+            raise InputError("--speed sets one speed for all extrusion and --speed-scale scales "
+                             "the G-code's feeds: give one of them, not both")
         if self.vel_scale is not None and not 0 < self.vel_scale <= 1:
             raise InputError("--vel-scale must be in (0, 1]")
+        if self.timing_solver not in TIMING_SOLVERS:
+            raise InputError(f"--timing-solver must be one of {', '.join(TIMING_SOLVERS)}")
         if self.corner_speed not in CORNER_SPEEDS:
             raise InputError(f"--corner-speed must be one of {', '.join(CORNER_SPEEDS)}")
         if self.max_lines < 100:
@@ -185,7 +194,8 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
         t = time.perf_counter()
         limits, travel = timing_setup(cell, opts)
         try:
-            traj, timing = time_trajectory(traj, limits, travel, progress=bar("timing"))
+            traj, timing = time_trajectory(traj, limits, travel, solver=opts.timing_solver,
+                                           progress=bar("timing"))
             traj, timing = _lift_travels(traj, timing, cell, opts, crep, limits, travel)
         except InfeasiblePlan as e:
             # the path is reachable but a move between runs is not: same outcome as unreachable
@@ -240,7 +250,8 @@ def _lift_travels(traj, timing, cell, opts, crep, limits, travel):
         lift += c.clearance_mm - float(short.min()) + 1.0
         crep.travel_lift_mm = lift
         traj, timing = time_trajectory(_untimed(traj), limits,
-                                       _replace(travel, clearance_m=lift * 1e-3))
+                                       _replace(travel, clearance_m=lift * 1e-3),
+                                       solver=opts.timing_solver)
     return traj, timing
 
 

@@ -54,6 +54,7 @@ class Cell:
     description: str = ""
     path: str | None = None
     signals: dict = field(default_factory=dict)   # every name of the [signals] table
+    area_mm: tuple[float, float] | None = None    # bed extents (X, Y) centred on the wobj origin
 
     @property
     def vel_rad_s(self) -> np.ndarray:
@@ -154,8 +155,8 @@ class _Doc:
             raise self.error(f"'{key}' must be finite", table, key)
         return a
 
-    def pose(self, table: str) -> np.ndarray:
-        self.check_keys(table, {"position_mm", "quaternion_wxyz", "rpy_deg"})
+    def pose(self, table: str, extra_keys: tuple[str, ...] = ()) -> np.ndarray:
+        self.check_keys(table, {"position_mm", "quaternion_wxyz", "rpy_deg", *extra_keys})
         p = self.vector(table, "position_mm", 3, required=True) / 1000.0
         quat = self.vector(table, "quaternion_wxyz", 4)
         rpy = self.vector(table, "rpy_deg", 3)
@@ -255,7 +256,10 @@ def load_cell(name_or_path: str | None = None, *, robot: str | None = None,
         tl = load_tool(tool)
 
     base = doc.pose("base") if "base" in doc.data else np.eye(4)
-    wobj = doc.pose("wobj")
+    wobj = doc.pose("wobj", extra_keys=("area_mm",))
+    area = doc.vector("wobj", "area_mm", 2)
+    if area is not None and not np.all(area > 0):
+        raise doc.error("area_mm must be two positive sizes in mm", "wobj", "area_mm")
 
     doc.check_keys("motion", {"vel_scale", "acc_deg_s2"})
     vel_scale = float(doc.get("motion", "vel_scale", (int, float), default=1.0))
@@ -285,7 +289,8 @@ def load_cell(name_or_path: str | None = None, *, robot: str | None = None,
                 acc_rad_s2=acc, extruder_ao=signals["extruder_ao"],
                 extruder_do=signals["extruder_do"],
                 description=doc.get(None, "description", str, default=""), path=doc.path,
-                signals=dict(signals))
+                signals=dict(signals),
+                area_mm=None if area is None else (float(area[0]), float(area[1])))
 
 
 # ---- tool orientations and reach ---------------------------------------------------------------

@@ -320,8 +320,19 @@ def _add_plan(sub) -> None:
     g.add_argument("--orient", choices=("optimize", "clip", "seed"), default="optimize",
                    help="optimize (default); clip: normal clipped to the tilt cone, no smoothing; "
                         "seed: the seed's rotation about the bed x axis")
-    g.add_argument("--place", default="center", metavar="center|gcode|X,Y",
-                   help="where the part sits on the bed (wobj) frame (default center)")
+    g.add_argument("--place", default="center", metavar="center|gcode|X,Y|auto",
+                   help="where the part sits on the bed (wobj) frame (default center); auto: "
+                        "search position and rotation about the bed normal inside the cell's "
+                        "bed area ([wobj] area_mm) for the best --place-objective")
+    g.add_argument("--rotate", type=float, default=0.0, metavar="DEG",
+                   help="turn the part about the bed normal before placing it (default 0)")
+    g.add_argument("--place-objective", choices=("margin", "cycle", "speed"), default="margin",
+                   help="what --place auto maximises after feasibility: margin (the smaller of "
+                        "the joint and wrist margins, then cycle time; default), cycle (shortest "
+                        "cycle time), speed (most of the path at the feed)")
+    g.add_argument("--scheduler", metavar="ADDR",
+                   help="Dask scheduler (tcp://host:8786) that scores --place auto candidates "
+                        "in parallel")
     c = p.add_argument_group("cell")
     c.add_argument("--cell", help="cell name (models/cells) or TOML file; default irb4600_angled")
     c.add_argument("--robot", help="replace the cell's robot (e.g. irb6700)")
@@ -358,10 +369,12 @@ def _add_plan(sub) -> None:
     p.set_defaults(func=_run_plan)
 
 
-def _run_plan(args, console: Console) -> int:
+def plan_options(args):
+    """nps plan's options (an argparse namespace of the plan parser) -> PlanOptions; `nps sweep`
+    maps its study through the same function."""
     from .orient import OrientOptions
-    from .pipeline import PlanOptions, plan_gcode, write_outputs
-    opts = PlanOptions(
+    from .pipeline import PlanOptions
+    return PlanOptions(
         orient=OrientOptions(max_tilt_deg=args.max_tilt, joint_margin_deg=args.joint_margin,
                              wrist_margin_deg=args.wrist_margin, smooth_mm=args.smooth,
                              curve_mm=args.smooth_turn,
@@ -370,7 +383,29 @@ def _run_plan(args, console: Console) -> int:
         speed_mm_s=args.speed, speed_scale=args.speed_scale, vel_scale=args.vel_scale,
         tcp_acc_mm_s2=args.tcp_acc, acc_scale=args.acc_scale, corner_speed=args.corner_speed,
         lift_mm=args.lift, max_lines=args.max_lines,
-        extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops)
+        extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops,
+        rotate_deg=args.rotate, place_objective=args.place_objective)
+
+
+def infeasible_message(res, report_path) -> str | None:
+    """Why a plan gets exit 3 (None: it does not), as `nps plan` says it."""
+    o = res.orient
+    if res.travel_problem:
+        return f"{res.travel_problem}; see {report_path}; no RAPID written"
+    if not res.feasible:
+        first = o.unreachable[:5]
+        where = "; ".join(f"point {u['index']} layer {u['layer']} at "
+                          f"({', '.join(f'{v:.1f}' for v in u['xyz_mm'])}) mm: {u['reason']}"
+                          for u in first)
+        return (f"{o.unreachable_count:,} points cannot be reached ({where}"
+                f"{'; ...' if o.unreachable_count > len(first) else ''}); "
+                f"see {report_path}; no RAPID written")
+    return None
+
+
+def _run_plan(args, console: Console) -> int:
+    from .pipeline import plan_gcode, write_outputs
+    opts = plan_options(args)
     gcode = Path(args.gcode)
     outdir = Path(args.output) if args.output else gcode.with_name(gcode.stem + "_nps")
     bars: list = []
@@ -379,15 +414,25 @@ def _run_plan(args, console: Console) -> int:
         bars.append(console.bar(stage))
         return bars[-1]
 
+    client = None
     try:
-        res = plan_gcode(gcode, opts, progress_for)
+        if args.scheduler:
+            from .sweep import connect
+            client = connect(args.scheduler)
+        res = plan_gcode(gcode, opts, progress_for, client=client)
         paths = write_outputs(res, outdir, deterministic=not args.timings)
     finally:
         for b in bars:
             b.close()
+        if client is not None:
+            client.close()
     for w in res.warnings:
         console.warn(w)
     o = res.orient
+    if res.placement is not None:
+        pl = res.placement
+        console.info(f"placement: part centre at ({pl['x_mm']:.1f}, {pl['y_mm']:.1f}) mm, turned "
+                     f"{pl['rotation_deg']:.1f} deg, chosen from {pl['candidates']} candidates")
     console.info(f"{gcode}: {len(res.toolpath):,} moves, {res.toolpath.n_layers} layers, "
                  f"{o.points:,} points planned on {res.cell.robot.name} ({res.cell.name})")
     console.info(f"tilt max {o.tilt_max_deg:.2f} deg (limit {args.max_tilt:g}), min joint margin "
@@ -398,17 +443,50 @@ def _run_plan(args, console: Console) -> int:
                      f"{tr.travel_s:.1f} s), {100 * tr.within_tol_fraction:.1f} % of the path "
                      f"within 2 % of the feed, {len(tr.dips)} speed dips")
     console.info("wrote " + ", ".join(str(p) for p in paths))
-    if res.travel_problem:
-        raise InfeasiblePlan(f"{res.travel_problem}; see "
-                             f"{outdir / (gcode.stem + '_report.json')}; no RAPID written")
-    if not res.feasible:
-        first = o.unreachable[:5]
-        where = "; ".join(f"point {u['index']} layer {u['layer']} at "
-                          f"({', '.join(f'{v:.1f}' for v in u['xyz_mm'])}) mm: {u['reason']}"
-                          for u in first)
-        raise InfeasiblePlan(f"{o.unreachable_count:,} points cannot be reached ({where}"
-                             f"{'; ...' if o.unreachable_count > len(first) else ''}); "
-                             f"see {outdir / (gcode.stem + '_report.json')}; no RAPID written")
+    problem = infeasible_message(res, outdir / (gcode.stem + "_report.json"))
+    if problem:
+        raise InfeasiblePlan(problem)
+    return EXIT_OK
+
+
+# ---- nps sweep ---------------------------------------------------------------------------------
+
+def _add_sweep(sub) -> None:
+    p = sub.add_parser("sweep", help="plan every combination of a study's options on Dask; one "
+                                     "table of results")
+    p.add_argument("study", help="study TOML: gcode globs, [grid] and [fixed] nps plan options")
+    p.add_argument("-o", "--output", metavar="DIR", required=True,
+                   help="folder for results.parquet, results.csv and the finished rows")
+    p.add_argument("--scheduler", metavar="ADDR",
+                   help="an existing Dask scheduler (tcp://host:8786); default: a LocalCluster "
+                        "with one worker per core")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="LocalCluster worker processes (default: one per core)")
+    p.add_argument("--keep-outputs", action="store_true",
+                   help="also write every plan's outputs to DIR/plans/PART_ID/")
+    p.add_argument("--restart", action="store_true",
+                   help="plan everything again instead of keeping the finished rows in DIR")
+    p.set_defaults(func=_run_sweep)
+
+
+def _run_sweep(args, console: Console) -> int:
+    from .sweep import connect, load_study, run
+    study = load_study(args.study)
+    if args.workers is not None and args.workers < 1:
+        raise InputError("--workers must be at least 1")
+    client = connect(args.scheduler) if args.scheduler else None
+    bar = console.bar("sweep", "plans")
+    try:
+        df = run(study, client=client, outdir=args.output, keep_outputs=args.keep_outputs,
+                 workers=args.workers, progress=bar, resume=not args.restart)
+    finally:
+        bar.close()
+        if client is not None:
+            client.close()
+    counts = df["exit"].value_counts().to_dict() if len(df) else {}
+    console.info(f"{len(df)} plans: {counts.get(0, 0)} feasible, {counts.get(3, 0)} infeasible, "
+                 f"{counts.get(2, 0)} bad input, {counts.get(1, 0)} internal errors; wrote "
+                 f"{Path(args.output) / 'results.parquet'}, {Path(args.output) / 'results.csv'}")
     return EXIT_OK
 
 
@@ -431,6 +509,7 @@ def _run_gui(args, console: Console) -> int:
 
 _COMMANDS = [_add_normals, _add_example]
 _COMMANDS += [_add_fk, _add_ik, _add_plan, _add_gui]
+_COMMANDS += [_add_sweep]
 # (more commands register here: fk, ik, plan, gui)
 
 

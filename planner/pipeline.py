@@ -6,7 +6,7 @@ atomically in one go. The CLI and notebooks call these; each stage stays usable 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -52,6 +52,8 @@ class PlanOptions:
     extruder: str = "ao"                # ao | triggspeed | do | none
     rapid: bool = True                  # write the RAPID program (feasible plans only)
     fix_z_drops: bool = False           # repair the fork's Z-drop bug while reading
+    rotate_deg: float = 0.0             # part turned about the bed normal before placing it
+    place_objective: str = "margin"     # what orient.place = "auto" maximises (placement.py)
 
     def validate(self) -> None:
         self.orient.validate()
@@ -72,6 +74,11 @@ class PlanOptions:
             raise InputError("--max-lines must be at least 100")
         if not 0 <= self.lift_mm < np.inf:
             raise InputError(f"--lift must be a number of mm >= 0, not {self.lift_mm}")
+        if not -np.inf < self.rotate_deg < np.inf:
+            raise InputError(f"--rotate must be a finite number of deg, not {self.rotate_deg}")
+        from .placement import OBJECTIVES
+        if self.place_objective not in OBJECTIVES:
+            raise InputError(f"--place-objective must be one of {', '.join(OBJECTIVES)}")
 
 
 @dataclass
@@ -86,6 +93,7 @@ class PlanResult:
     timing: TimingReport | None
     stage_s: dict = field(default_factory=dict)
     travel_problem: str | None = None   # why a travel between runs cannot be planned
+    placement: dict | None = None       # --place auto: the chosen placement and runners-up
 
     @property
     def feasible(self) -> bool:
@@ -142,8 +150,10 @@ def _refuse_z_drops(tp: Toolpath, gcode) -> None:
 
 
 def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
-               progress_for: ProgressFactory = None) -> PlanResult:
-    """Run every stage; an infeasible orientation stops before timing (no exception)."""
+               progress_for: ProgressFactory = None, client=None) -> PlanResult:
+    """Run every stage; an infeasible orientation stops before timing (no exception).
+    orient.place = "auto" searches the placement first (its candidates on the Dask `client`
+    when given); the result's options then hold the placement chosen."""
     opts.validate()
     bar = progress_for or (lambda stage: None)
     stage_s: dict[str, float] = {}
@@ -160,6 +170,19 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     t = time.perf_counter()
     nr = estimate_normals(tp, opts.normals, progress=bar("normals"))
     stage_s["normals"] = time.perf_counter() - t
+
+    placement = None
+    if opts.orient.place == "auto":
+        from .placement import search_placement
+        t = time.perf_counter()
+        found = search_placement(tp, nr, cell, opts, client)
+        opts = replace(opts, rotate_deg=found.rotation_deg,
+                       orient=replace(opts.orient, place=f"{found.x_mm!r},{found.y_mm!r}"))
+        placement = found.record()
+        stage_s["placement"] = time.perf_counter() - t
+    if opts.rotate_deg:
+        from .placement import rotate_toolpath
+        tp, nr = rotate_toolpath(tp, nr, opts.rotate_deg)
 
     t = time.perf_counter()
     traj, orep = plan_orientation(tp, nr, cell, opts.orient, progress=bar("orient"))
@@ -185,7 +208,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
         stage_s["timing"] = time.perf_counter() - t
     return PlanResult(gcode=Path(gcode), options=opts, toolpath=tp, normals=nr, cell=cell,
                       trajectory=traj, orient=orep, timing=timing, stage_s=stage_s,
-                      travel_problem=travel_problem)
+                      travel_problem=travel_problem, placement=placement)
 
 
 # ---- outputs -----------------------------------------------------------------------------------
@@ -236,6 +259,8 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
                "layers": int(res.toolpath.n_layers), "runs": int(res.toolpath.n_runs),
                "orient": orient}
     dips = None
+    if res.placement is not None:
+        metrics["placement"] = res.placement
     if res.timing is not None:
         tr = res.timing
         metrics["timing"] = tr.summary()

@@ -191,7 +191,11 @@ def _check_value(name: str, value, flags: dict, err: Callable[[str], InputError]
     if act.nargs != 0 and isinstance(value, bool):
         raise err(f"{name} needs a value, not {value!r}")
     try:
-        plan_options_of([(name, value)]).validate()
+        opts = plan_options_of([(name, value)])
+        opts.validate()
+        if name in ("cell", "robot", "tool"):   # names are checked now, not plan by plan
+            from .cell import load_cell
+            load_cell(opts.cell, robot=opts.robot, tool=opts.tool)
     except InputError as e:
         raise err(f"{name} = {value!r}: {e.message}") from None
 
@@ -220,18 +224,19 @@ def plan_one(spec: PlanSpec, keep_dir: str | None = None) -> dict:
     try:
         opts = plan_options_of(spec.options)
         res = plan_gcode(spec.gcode_path, opts)
+        report, _ = build_plan_report(res, deterministic=True)
+        report_path = "the report"
         if keep_dir is not None:
             out = Path(keep_dir) / f"{Path(spec.gcode).stem}_{spec.plan_id}"
             write_outputs(res, out)
             report_path = out / f"{res.gcode.stem}_report.json"
-        else:
-            report_path = "the report"
-        report, _ = build_plan_report(res, deterministic=True)
         problem = infeasible_message(res, report_path)
         report["inputs"].pop("gcode", None)   # where the file sits: the gcode column says it
         row.update({"exit": EXIT_INFEASIBLE if problem else EXIT_OK, "error": problem or ""})
         row.update(flatten(report))
     except InputError as e:
+        if e.path == spec.gcode_path:     # name the file as the study does, wherever it sits
+            e = InputError(e.message, spec.gcode, e.line)
         row.update({"exit": EXIT_INPUT, "error": str(e)})
     except Exception as e:  # a bug in one plan must not lose the study: the row says what
         row.update({"exit": EXIT_INTERNAL, "error": f"internal error: {type(e).__name__}: {e}"})

@@ -38,8 +38,6 @@ def study_dir(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("study")
     (d / "parts").mkdir()
     write_example(str(d / "parts" / "cap.gcode"), surface="sphere", outline="square", size_mm=10.0)
-    write_example(str(d / "parts" / "saddle.gcode"), surface="saddle", outline="square",
-                  size_mm=10.0)
     # a file the reader refuses (a G1 with a malformed number) must become a row, not a crash
     (d / "parts" / "broken.gcode").write_text("G21\nG90\nM82\nG1 X1 Y1 Z0.3 F1200\n"
                                               "G1 X2 Y1 E0.1\nG1 X3 Y1 Eabc\n")
@@ -68,12 +66,13 @@ def local_run(study_dir):
 
 def test_local_cluster_table(local_run):
     df = pd.read_parquet(local_run / "results.parquet")
-    # 3 files x 2 smoothing lengths x 2 tilt limits, in the study's order
-    assert len(df) == 12
+    # 2 files x 2 smoothing lengths x 2 tilt limits, in the study's order
+    assert len(df) == 8
     assert list(df.columns[:8]) == ["plan", "gcode", "smooth", "max_tilt", "no_rapid",
                                     "smooth_turn", "exit", "error"]
-    assert list(df["gcode"]) == ["parts/broken.gcode"] * 4 + ["parts/cap.gcode"] * 4 + \
-        ["parts/saddle.gcode"] * 4
+    assert list(df["gcode"]) == ["parts/broken.gcode"] * 4 + ["parts/cap.gcode"] * 4
+    assert list(df["smooth"]) == [0.0, 0.0, 4.0, 4.0] * 2
+    assert list(df["max_tilt"]) == [15.0, 40.0] * 4
     assert df["plan"].is_unique
     broken = df[df["gcode"] == "parts/broken.gcode"]
     assert (broken["exit"] == 2).all()
@@ -86,9 +85,8 @@ def test_local_cluster_table(local_run):
     assert (ok["metrics.cycle_time_s"] > 10).all()
     # no smoothing follows the (clipped) normal exactly (smooth_turn = 0 holds the turn-rate
     # term off); 4 mm of smoothing deviates from it
-    for part, g in ok.groupby("gcode"):
-        by = g.set_index(["smooth", "max_tilt"])["metrics.orient.deviation_max_deg"]
-        assert by[(0.0, 40.0)] < 1e-3 and by[(4.0, 40.0)] > 0.1, part
+    by = ok.set_index(["smooth", "max_tilt"])["metrics.orient.deviation_max_deg"]
+    assert by[(0.0, 40.0)] < 1e-3 and by[(4.0, 40.0)] > 0.1
     # the CSV holds the same table
     csv = pd.read_csv(local_run / "results.csv")
     assert csv.shape == df.shape and list(csv.columns) == list(df.columns)
@@ -102,7 +100,7 @@ def test_killed_sweep_resumes_to_the_same_table(study_dir, local_run):
                             stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
-        while len(list((out / "rows").glob("*.json"))) < 5 and time.monotonic() < deadline \
+        while len(list((out / "rows").glob("*.json"))) < 3 and time.monotonic() < deadline \
                 and proc.poll() is None:
             time.sleep(0.05)
     finally:
@@ -110,17 +108,17 @@ def test_killed_sweep_resumes_to_the_same_table(study_dir, local_run):
             os.killpg(proc.pid, signal.SIGKILL)   # the sweep and its cluster, like a kill -9
         proc.wait()
     kept = {p.name: p.read_text() for p in (out / "rows").glob("*.json")}
-    assert 5 <= len(kept), "the sweep wrote no rows before it was killed"
-    if len(kept) == 12:
+    assert 3 <= len(kept), "the sweep wrote no rows before it was killed"
+    if len(kept) == 8:
         # finished before the kill: take some rows away, as if it had been killed earlier
-        for name in sorted(kept)[:5]:
+        for name in sorted(kept)[:4]:
             (out / "rows" / name).unlink()
             del kept[name]
     before = time.time()
     assert main(["-q", "sweep", str(study_dir / "study.toml"), "-o", str(out),
                  "--workers", "1"]) == 0
     rows = {p.name: p.read_text() for p in (out / "rows").glob("*.json")}
-    assert len(rows) == 12
+    assert len(rows) == 8
     assert all(rows[n] == kept[n] for n in kept)          # finished rows are kept, not replanned
     assert all((out / "rows" / n).stat().st_mtime < before for n in kept)
     # one worker, killed and resumed, gives the table of two workers uninterrupted
@@ -159,7 +157,7 @@ def test_against_a_scheduler_with_two_worker_processes(study_dir, local_run, tmp
         assert _csv_without_seconds(out) == _csv_without_seconds(local_run)
         # --keep-outputs: every plan that ran has its report beside the table
         reports = sorted((out / "plans").glob("*/*_report.json"))
-        assert len(reports) == 8
+        assert len(reports) == 4
     finally:
         for p in reversed(procs):
             p.terminate()

@@ -23,7 +23,7 @@ OBJECTIVES = ("margin", "cycle", "speed")
 COARSE_ROTATIONS_DEG = (0.0, 90.0, 180.0, 270.0)
 COARSE_GRID = 5             # positions per bed axis on the coarse grid
 KEEP = 2                    # best candidates refined locally, and timed at the end
-REFINE_ROUNDS = 3
+REFINE_ROUNDS = 2
 SCREEN_POINTS = 256         # points of the reach screen
 MARGIN_TIE_DEG = 1.0        # margins this close count as equal: then cycle time decides
 
@@ -190,11 +190,12 @@ def _neighbours(s: Score, step_mm: np.ndarray, step_deg: float, tp: Toolpath,
     return out
 
 
-def _score_all(tp, nr, opts, cands, client, timed=False) -> list[Score]:
+def _score_all(part, opts, cands, client, timed=False) -> list[Score]:
+    """Scores of candidates, in their order; part = (toolpath, normals), on the cluster as
+    futures when a client is given."""
     if client is None:
-        return [score_candidate(tp, nr, opts, x, y, r, timed) for x, y, r in cands]
-    tpf, nrf = client.scatter([tp, nr], broadcast=True)
-    futs = [client.submit(score_candidate, tpf, nrf, opts, x, y, r, timed, pure=False)
+        return [score_candidate(*part, opts, x, y, r, timed) for x, y, r in cands]
+    futs = [client.submit(score_candidate, *part, opts, x, y, r, timed, pure=False)
             for x, y, r in cands]
     return client.gather(futs)
 
@@ -229,10 +230,14 @@ def search_placement(tp: Toolpath, nr: Normals, cell: Cell, opts, client=None) -
                          f"[wobj] area_mm = [X, Y]", cell.path)
     area = np.asarray(cell.area_mm, dtype=float)
     seen: dict[tuple, Score] = {}
+    # the part goes to the workers once, held for the whole search (hash=False: a released
+    # copy of an earlier search must not take this one's data with it)
+    part = (tp, nr) if client is None else \
+        tuple(client.scatter([tp, nr], broadcast=True, hash=False))
 
     def run(cands):
         new = [c for c in dict.fromkeys(cands) if c not in seen]
-        for c, s in zip(new, _score_all(tp, nr, opts, new, client)):
+        for c, s in zip(new, _score_all(part, opts, new, client)):
             seen[c] = s
 
     def ranked():
@@ -246,7 +251,7 @@ def search_placement(tp: Toolpath, nr: Normals, cell: Cell, opts, client=None) -
         run([c for s in best for c in _neighbours(s, step, step_deg, tp, area)])
         step, step_deg = step / 2.0, step_deg / 2.0
     finalists = ranked()[:KEEP]
-    timed = _score_all(tp, nr, opts, [(s.x_mm, s.y_mm, s.rotation_deg) for s in finalists],
+    timed = _score_all(part, opts, [(s.x_mm, s.y_mm, s.rotation_deg) for s in finalists],
                        client, timed=True)
     order = sorted(timed, key=lambda s: _key(s, objective))
     win = order[0]

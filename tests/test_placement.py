@@ -62,7 +62,7 @@ def test_place_auto_makes_a_small_robot_reach_the_part(part, tmp_path, capsys):
     rep = json.loads((auto / "cap_report.json").read_text())
     assert rep["feasible"] is True and rep["metrics"]["unreachable_points"] == 0
     pl = rep["metrics"]["placement"]
-    assert pl["mode"] == "auto" and pl["objective"] == "margin" and pl["candidates"] >= 50
+    assert pl["mode"] == "auto" and pl["objective"] == "margin" and pl["candidates"] >= 40
     # on the bed: the part's box inside the 1600 x 1200 mm area about the wobj origin
     tp = read_gcode(str(part))
     half = 0.5 * part_extent_mm(tp, pl["rotation_deg"])

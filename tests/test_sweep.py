@@ -158,6 +158,15 @@ def test_against_a_scheduler_with_two_worker_processes(study_dir, local_run, tmp
         # --keep-outputs: every plan that ran has its report beside the table
         reports = sorted((out / "plans").glob("*/*_report.json"))
         assert len(reports) == 4
+        # --place auto scores its candidates on the cluster and finds what one process finds
+        part = study_dir / "parts" / "cap.gcode"
+        outs = {}
+        for name, extra in (("serial", []), ("dask", ["--scheduler", address])):
+            outs[name] = tmp_path / f"auto_{name}"
+            assert main(["-q", "plan", str(part), "--robot", "irb1200", "--no-rapid", "--place",
+                         "auto", "-o", str(outs[name]), *extra]) == 0
+        assert (outs["serial"] / "cap_report.json").read_bytes() == \
+            (outs["dask"] / "cap_report.json").read_bytes()
     finally:
         for p in reversed(procs):
             p.terminate()

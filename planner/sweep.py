@@ -378,3 +378,42 @@ def run(study, client=None, outdir: str | os.PathLike | None = None, keep_output
             cluster.close()
         if tmp is not None:
             tmp.cleanup()
+
+
+# ---- the study's figure ------------------------------------------------------------------------
+
+DEVIATION = "metrics.orient.deviation_mean_deg"
+SPEED_HOLDING = "metrics.tcp_speed_error.within_tolerance_fraction"
+
+
+def plot_smoothing(df, option: str = "smooth"):
+    """Per part: mean deviation from the wanted axis (solid) and the share of the path within
+    2 % of the feed (dashed) against the smoothing length; one pair of lines per combination of
+    the other options. Feasible plans only. Returns a matplotlib Figure (matplotlib is needed)."""
+    import matplotlib.pyplot as plt
+    ok = df[(df["exit"] == 0) & df[DEVIATION].notna()]
+    parts = list(dict.fromkeys(ok["gcode"]))
+    fig, axes = plt.subplots(1, max(len(parts), 1), figsize=(5.2 * max(len(parts), 1), 3.6),
+                             squeeze=False)
+    others = [c for c in df.columns[: list(df.columns).index("exit")]
+              if c not in ("plan", "gcode", option) and df[c].nunique(dropna=False) > 1]
+    for ax, part in zip(axes[0], parts):
+        sel = ok[ok["gcode"] == part]
+        right = ax.twinx()
+        groups = sel.groupby(others, sort=True) if others else [((), sel)]
+        for i, (key, g) in enumerate(groups):
+            g = g.sort_values(option)
+            key = key if isinstance(key, tuple) else (key,)
+            label = ", ".join(f"{c} {v:g}" if isinstance(v, float) else f"{c} {v}"
+                              for c, v in zip(others, key)) or "deviation"
+            color = plt.cm.viridis(0.85 * i / max(len(groups) - 1, 1))
+            ax.plot(g[option], g[DEVIATION], "o-", color=color, label=label)
+            right.plot(g[option], 100.0 * g[SPEED_HOLDING], "s--", color=color, ms=4)
+        ax.set_title(Path(part).name)
+        ax.set_xlabel(f"{option} (mm)")
+        ax.set_ylabel("mean deviation from d* (deg), solid")
+        right.set_ylabel("path within 2 % of the feed (%), dashed")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return fig

@@ -154,3 +154,15 @@ def test_robodk_like_baseline(summary):
     assert [r["part"] for r in summary["robodk"]] == summary["parts"]
     for r in summary["robodk"]:
         assert 0.0 <= r["reachable_pct"] <= 100.0 and r["rate_max"] >= 0.0
+
+
+def test_sweep_study_of_smoothing(summary):
+    # the notebook's planner.sweep.run study: 2 parts x 3 smoothing lengths x 2 tilt limits
+    rows = summary["sweep"]
+    assert len(rows) == 12 and all(r["exit"] == 0 for r in rows)
+    for part in {r["gcode"] for r in rows}:
+        for tilt in {r["max_tilt"] for r in rows}:
+            by = {r["smooth"]: r for r in rows if r["gcode"] == part and r["max_tilt"] == tilt}
+            assert sorted(by) == [0.0, 1.5, 4.0]
+            assert by[0.0]["dev_mean"] < 1e-3 < by[1.5]["dev_mean"] < by[4.0]["dev_mean"]
+            assert all(0.0 < r["within_tol"] <= 1.0 for r in by.values())

@@ -69,7 +69,8 @@ class Study:
         for g in self.gcode:
             for combo in itertools.product(*(self.grid[k] for k in names)):
                 opts = tuple(zip(names, combo)) + tuple(self.fixed.items())
-                key = json.dumps([g, [[k, v] for k, v in opts]], sort_keys=True)
+                # the id names what is planned, not how the file lists it
+                key = json.dumps([g, sorted([k, v] for k, v in opts)])
                 pid = hashlib.sha256(key.encode()).hexdigest()[:16]
                 out.append(PlanSpec(pid, g, str(Path(self.base_dir) / g), opts))
         return out
@@ -99,7 +100,7 @@ def _argv(options: Iterable[tuple[str, object]], flags: dict) -> list[str]:
             if value:
                 argv.append(flag)
         else:
-            argv += [flag, _text(value)]
+            argv.append(f"{flag}={_text(value)}")    # with '=' a value may start with a minus
     return argv
 
 

@@ -193,3 +193,26 @@ def test_bad_study_is_exit_2_naming_file_and_key(study_dir, tmp_path, capsys, te
     err = capsys.readouterr().err
     assert f"{f}{where}" in err and what in err
     assert not (tmp_path / "out").exists()
+
+
+def test_study_options_map_like_nps_plan():
+    # the study goes through nps plan's own parser: switches, negative values, defaults
+    o = sweep.plan_options_of([("place", "-100,50"), ("rotate", -30.0), ("no_rapid", True),
+                               ("smooth", 0), ("cell", "irb4600_straight")])
+    assert (o.orient.place, o.rotate_deg, o.rapid, o.orient.smooth_mm, o.cell) == \
+        ("-100,50", -30.0, False, 0.0, "irb4600_straight")
+    assert o.orient.max_tilt_deg == 40.0 and o.speed_scale == 1.0
+    assert sweep.plan_options_of([("no_rapid", False)]).rapid is True
+
+
+def test_plan_ids_name_the_plan_not_the_file_layout(tmp_path):
+    (tmp_path / "a.gcode").write_text("G1 X1 Y1\n")
+    one = sweep.load_study({"gcode": ["a.gcode"], "grid": {"smooth": [0, 1], "max_tilt": [20]},
+                            "fixed": {"no_rapid": True}}, base_dir=tmp_path)
+    two = sweep.load_study({"gcode": ["a.gcode"], "fixed": {"max_tilt": 20, "no_rapid": True},
+                            "grid": {"smooth": [0, 1]}}, base_dir=tmp_path)
+    assert [p.plan_id for p in one.plans()] == [p.plan_id for p in two.plans()]
+    assert len({p.plan_id for p in one.plans()}) == 2
+    with pytest.raises(InputError, match="both in"):
+        sweep.load_study({"gcode": ["a.gcode"], "grid": {"smooth": [0]},
+                          "fixed": {"smooth": 1}}, base_dir=tmp_path)

@@ -102,3 +102,25 @@ def test_bad_bed_area_names_the_line(tmp_path, capsys):
                     if ln.startswith("area_mm"))
     assert main(["fk", "--cell", str(cell), "0", "0", "0", "0", "30", "0"]) == 2
     assert f"{cell}:{line}: area_mm must be two positive sizes" in capsys.readouterr().err
+
+
+def test_objectives_rank_feasible_first_then_their_measure():
+    from planner.placement import Score, _key
+    unreachable = Score(0, 0, 0, unreachable=3, joint_margin_deg=80, wrist_deg=80,
+                        margin_deg=70, cycle_s=None, within_tol_fraction=None)
+    wide_slow = Score(1, 0, 0, unreachable=0, joint_margin_deg=40, wrist_deg=30,
+                      margin_deg=20.2, cycle_s=130.0, within_tol_fraction=0.90)
+    wide_fast = Score(2, 0, 0, unreachable=0, joint_margin_deg=40, wrist_deg=30,
+                      margin_deg=20.7, cycle_s=120.0, within_tol_fraction=0.80)
+    tight_fastest = Score(3, 0, 0, unreachable=0, joint_margin_deg=12, wrist_deg=14,
+                          margin_deg=4.0, cycle_s=100.0, within_tol_fraction=0.95)
+    cands = [unreachable, wide_slow, wide_fast, tight_fastest]
+
+    def best(objective):
+        return sorted(cands, key=lambda s: _key(s, objective))[0]
+    # margins within the same whole degree tie: the shorter cycle decides
+    assert best("margin") is wide_fast
+    assert best("cycle") is tight_fastest
+    assert best("speed") is tight_fastest
+    assert sorted(cands, key=lambda s: _key(s, "speed"))[1] is wide_slow
+    assert sorted(cands, key=lambda s: _key(s, "margin"))[-1] is unreachable

@@ -388,18 +388,20 @@ def plan_options(args):
 
 
 def infeasible_message(res, report_path) -> str | None:
-    """Why a plan gets exit 3 (None: it does not), as `nps plan` says it."""
+    """Why a plan gets exit 3 (None: it does not), as `nps plan` says it (report_path None: no
+    report was written)."""
     o = res.orient
+    see = f"; see {report_path}" if report_path else ""
     if res.travel_problem:
-        return f"{res.travel_problem}; see {report_path}; no RAPID written"
+        return f"{res.travel_problem}{see}; no RAPID written"
     if not res.feasible:
         first = o.unreachable[:5]
         where = "; ".join(f"point {u['index']} layer {u['layer']} at "
                           f"({', '.join(f'{v:.1f}' for v in u['xyz_mm'])}) mm: {u['reason']}"
                           for u in first)
         return (f"{o.unreachable_count:,} points cannot be reached ({where}"
-                f"{'; ...' if o.unreachable_count > len(first) else ''}); "
-                f"see {report_path}; no RAPID written")
+                f"{'; ...' if o.unreachable_count > len(first) else ''}){see}; "
+                f"no RAPID written")
     return None
 
 

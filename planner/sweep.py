@@ -33,7 +33,6 @@ from .atomic import atomic_write
 from .errors import InputError
 from .progress import Progress
 
-    
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_INFEASIBLE = 0, 1, 2, 3
 # options the sweep decides itself: where outputs go, and what would make tables differ per run
 _NOT_STUDY_OPTIONS = {"gcode", "output", "timings", "scheduler", "func", "help"}
@@ -226,7 +225,7 @@ def plan_one(spec: PlanSpec, keep_dir: str | None = None) -> dict:
         opts = plan_options_of(spec.options)
         res = plan_gcode(spec.gcode_path, opts)
         report, _ = build_plan_report(res, deterministic=True)
-        report_path = "the report"
+        report_path = None
         if keep_dir is not None:
             out = Path(keep_dir) / f"{Path(spec.gcode).stem}_{spec.plan_id}"
             write_outputs(res, out)
@@ -293,9 +292,11 @@ def _load_rows(rows_dir: Path, wanted: set[str]) -> dict:
         for p in sorted(rows_dir.glob("*.json")):
             if p.stem in wanted:
                 try:
-                    rows[p.stem] = json.loads(p.read_text(encoding="utf-8"))
+                    row = json.loads(p.read_text(encoding="utf-8"))
                 except (OSError, ValueError):
-                    continue     # a row being written when the sweep died: plan it again
+                    continue     # unreadable: plan it again
+                if row.get("exit") != EXIT_INTERNAL:   # an internal error may not recur
+                    rows[p.stem] = row
     return rows
 
 
@@ -334,7 +335,8 @@ def run(study, client=None, outdir: str | os.PathLike | None = None, keep_output
     study: a Study, a study TOML path or a dict of the same shape. client: a
     distributed.Client; None starts a LocalCluster (`workers` processes, default one per core)
     for this call. outdir: where rows and tables go (None: only the DataFrame is returned);
-    finished rows found there are kept and not planned again unless resume is False."""
+    finished rows found there are kept and not planned again unless resume is False (rows of
+    internal errors, exit 1, are planned again)."""
     import tempfile
     if not isinstance(study, Study):
         study = load_study(study)
@@ -358,10 +360,17 @@ def run(study, client=None, outdir: str | os.PathLike | None = None, keep_output
             from distributed import as_completed
             if own:
                 client = local_client(workers)
-            futs = [client.submit(plan_one, p, keep_dir, pure=False) for p in todo]
+            futs = {client.submit(plan_one, p, keep_dir, pure=False): p for p in todo}
             last = 0.0
-            for fut in as_completed(futs):
-                row = _save_row(rows_dir, fut.result())
+            for fut in as_completed(list(futs)):
+                try:
+                    result = fut.result()
+                except Exception as e:   # the worker died under the plan (memory, a crash)
+                    p = futs[fut]
+                    result = {"plan": p.plan_id, "gcode": p.gcode, **dict(p.options),
+                              "exit": EXIT_INTERNAL,
+                              "error": f"internal error: {type(e).__name__}: {e}"}
+                row = _save_row(rows_dir, result)
                 rows[row["plan"]] = row
                 if progress:
                     progress(len(rows), total)

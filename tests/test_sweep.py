@@ -3,6 +3,7 @@ processes started here; a killed sweep resumes to the same table; a bad plan is 
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
 import signal
@@ -114,6 +115,11 @@ def test_killed_sweep_resumes_to_the_same_table(study_dir, local_run):
         for name in sorted(kept)[:4]:
             (out / "rows" / name).unlink()
             del kept[name]
+    # a row of an internal error (say, a worker lost under the plan) is planned again
+    lost = sorted(kept)[0]
+    row = json.loads(kept.pop(lost))
+    row.update({"exit": 1, "error": "internal error: KilledWorker: lost"})
+    (out / "rows" / lost).write_text(json.dumps(row))
     before = time.time()
     assert main(["-q", "sweep", str(study_dir / "study.toml"), "-o", str(out),
                  "--workers", "1"]) == 0
@@ -139,7 +145,6 @@ def test_against_a_scheduler_with_two_worker_processes(study_dir, local_run, tmp
         deadline = time.monotonic() + 60
         while not sched_file.is_file() and time.monotonic() < deadline:
             time.sleep(0.1)
-        import json
         address = json.loads(sched_file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
         for _ in range(2):

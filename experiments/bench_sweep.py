@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -92,7 +93,9 @@ def main() -> None:
           f"| {' + '.join(Path(p).stem for p in PARTS)} | {n} | {w1:.1f} | {w2:.1f} | "
           f"{w2 / w1:.2f} | {task_s:.1f} | {same} |")
     counts = df2["exit"].value_counts().sort_index().to_dict()
-    print(f"exit codes: {counts}")
+    # the ratio means little when other jobs share the cores: say how busy the machine was
+    print(f"exit codes: {counts}; load average (1, 5, 15 min) at the end: "
+          f"{', '.join(f'{v:.1f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
     if not args.skip_loop:
         wl = loop_wall(study)
         print(f"\n`nps plan` in a loop over the same {n} combinations: {wl:.1f} s; overhead per "

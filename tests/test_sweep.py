@@ -133,7 +133,8 @@ def test_killed_sweep_resumes_to_the_same_table(study_dir, local_run):
                                   _parquet_without_seconds(local_run))
 
 
-def test_against_a_scheduler_with_two_worker_processes(study_dir, local_run, tmp_path):
+def test_against_a_scheduler_with_two_worker_processes(study_dir, local_run, tmp_path,
+                                                       monkeypatch):
     if not (BIN / "dask").is_file():
         pytest.skip("the dask command is not installed beside this interpreter")
     sched_file = tmp_path / "scheduler.json"
@@ -164,14 +165,23 @@ def test_against_a_scheduler_with_two_worker_processes(study_dir, local_run, tmp
         reports = sorted((out / "plans").glob("*/*_report.json"))
         assert len(reports) == 4
         # --place auto scores its candidates on the cluster and finds what one process finds
-        part = study_dir / "parts" / "cap.gcode"
-        outs = {}
-        for name, extra in (("serial", []), ("dask", ["--scheduler", address])):
-            outs[name] = tmp_path / f"auto_{name}"
-            assert main(["-q", "plan", str(part), "--robot", "irb1200", "--no-rapid", "--place",
-                         "auto", "-o", str(outs[name]), *extra]) == 0
-        assert (outs["serial"] / "cap_report.json").read_bytes() == \
-            (outs["dask"] / "cap_report.json").read_bytes()
+        # (a smaller search than the default: the test checks the same ranking, not the search)
+        from planner import placement
+        from planner.cell import load_cell
+        from planner.gcode import read_gcode
+        from planner.normals import estimate_normals
+        from planner.pipeline import PlanOptions
+        monkeypatch.setattr(placement, "COARSE_GRID", 3)
+        monkeypatch.setattr(placement, "REFINE_ROUNDS", 1)
+        tp = read_gcode(str(study_dir / "parts" / "cap.gcode"))
+        nr = estimate_normals(tp)
+        opts = PlanOptions(robot="irb1200")
+        cell = load_cell(robot="irb1200")
+        serial = placement.search_placement(tp, nr, cell, opts)
+        with Client(address, timeout="30s") as client:
+            remote = placement.search_placement(tp, nr, cell, opts, client=client)
+        assert remote.record() == serial.record()
+        assert serial.best.unreachable == 0 and serial.candidates >= 30
     finally:
         for p in reversed(procs):
             p.terminate()

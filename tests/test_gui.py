@@ -231,7 +231,7 @@ def test_infeasible_plan_lists_the_unreachable_points(tmp_path):
     n = rep["metrics"]["orient"]["unreachable_count"]
     assert n > 10 and f"{n:,} of" in s.headline
     listed = [ln for ln in s.lines if ln.startswith("  unreachable: point ")]
-    assert len(listed) == 10 and "position out of reach" in listed[0]
+    assert len(listed) == 10 and "out of reach" in listed[0]
     assert f"... and {n - 10:,} more" in s.text
     assert "no timing" in s.text
     assert not list(out.glob("*.mod"))

@@ -111,14 +111,14 @@ def test_infeasible_placement_exits_3_with_report_and_no_rapid(tmp_path, capsys)
     rc = main(["-q", "plan", str(EXAMPLE), "-o", str(tmp_path), "--place", "3000,0"])
     assert rc == 3
     err = capsys.readouterr().err
-    assert "cannot be reached" in err and "position out of reach" in err
+    assert "cannot be reached" in err and "mm: out of reach" in err
     assert not list(tmp_path.glob("*.mod"))
     rep = json.loads((tmp_path / "dome_square_report.json").read_text())
     assert rep["feasible"] is False
     pts = rep["unreachable"]["points"]
     assert rep["unreachable"]["count"] > 0 and pts
     assert {"index", "layer", "xyz_mm", "reason"} <= set(pts[0])
-    assert pts[0]["reason"] == "position out of reach"
+    assert pts[0]["reason"] == "out of reach"
     assert (tmp_path / "dome_square_report.html").exists()
 
 

@@ -153,7 +153,7 @@ def score_candidate(tp: Toolpath, nr: Normals, opts, x_mm: float, y_mm: float,
         from .timing import time_trajectory
         limits, travel = timing_setup(cell, opts)
         try:
-            _, tr = time_trajectory(traj, limits, travel)
+            _, tr = time_trajectory(traj, limits, travel, solver=opts.timing_solver)
             cycle, tol = float(tr.cycle_s), float(tr.within_tol_fraction)
         except InfeasiblePlan:
             unreachable = 1      # a travel that cannot be flown ranks as unreachable

@@ -64,6 +64,8 @@ class PlanOptions:
     reduce: ReduceOptions = ReduceOptions()  # point reduction between orientation and timing
     ao_step: float = 0.01               # RAPID: a new extruder value only past this relative change
     collision: CollisionOptions = CollisionOptions()   # --clearance, --no-collision
+    rotate_deg: float = 0.0             # part turned about the bed normal before placing it
+    place_objective: str = "margin"     # what orient.place = "auto" maximises (placement.py)
 
     def validate(self) -> None:
         self.orient.validate()
@@ -93,6 +95,11 @@ class PlanOptions:
             raise InputError("--max-lines must be at least 100")
         if not 0 <= self.lift_mm < np.inf:
             raise InputError(f"--lift must be a number of mm >= 0, not {self.lift_mm}")
+        if not -np.inf < self.rotate_deg < np.inf:
+            raise InputError(f"--rotate must be a finite number of deg, not {self.rotate_deg}")
+        from .placement import OBJECTIVES
+        if self.place_objective not in OBJECTIVES:
+            raise InputError(f"--place-objective must be one of {', '.join(OBJECTIVES)}")
 
 
 @dataclass
@@ -115,6 +122,7 @@ class PlanResult:
     @property
     def collision_count(self) -> int:
         return self.collision.unresolved_count if self.collision is not None else 0
+    placement: dict | None = None       # --place auto: the chosen placement and runners-up
 
     @property
     def feasible(self) -> bool:
@@ -198,8 +206,10 @@ def _note_steep_file_directions(nr: Normals, max_tilt_deg: float) -> Normals:
 
 
 def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
-               progress_for: ProgressFactory = None) -> PlanResult:
-    """Run every stage; an infeasible orientation stops before timing (no exception)."""
+               progress_for: ProgressFactory = None, client=None) -> PlanResult:
+    """Run every stage; an infeasible orientation stops before timing (no exception).
+    orient.place = "auto" searches the placement first (its candidates on the Dask `client`
+    when given); the result's options then hold the placement chosen."""
     opts.validate()
     bar = progress_for or (lambda stage: None)
     stage_s: dict[str, float] = {}
@@ -219,6 +229,19 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     stage_s["normals"] = time.perf_counter() - t
     if tp.tool_dir is not None:
         nr = _note_steep_file_directions(nr, opts.orient.max_tilt_deg)
+
+    placement = None
+    if opts.orient.place == "auto":
+        from .placement import search_placement
+        t = time.perf_counter()
+        found = search_placement(tp, nr, cell, opts, client)
+        opts = replace(opts, rotate_deg=found.rotation_deg,
+                       orient=replace(opts.orient, place=f"{found.x_mm!r},{found.y_mm!r}"))
+        placement = found.record()
+        stage_s["placement"] = time.perf_counter() - t
+    if opts.rotate_deg:
+        from .placement import rotate_toolpath
+        tp, nr = rotate_toolpath(tp, nr, opts.rotate_deg)
 
     t = time.perf_counter()
     traj, orep = plan_orientation(tp, nr, cell, opts.orient, progress=bar("orient"))
@@ -258,6 +281,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     return PlanResult(gcode=Path(gcode), options=opts, toolpath=tp, normals=nr, cell=cell,
                       trajectory=traj, orient=orep, timing=timing, stage_s=stage_s,
                       travel_problem=travel_problem, reduction=reduction, collision=crep,
+                      placement=placement,
                       clearance=clear)
 
 
@@ -374,6 +398,8 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
         metrics["collision"] = collision_metrics(res.collision)
         unreachable = list(unreachable) + list(res.collision.unresolved)
     dips = None
+    if res.placement is not None:
+        metrics["placement"] = res.placement
     if res.timing is not None:
         tr = res.timing
         metrics["timing"] = tr.summary()

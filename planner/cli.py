@@ -351,8 +351,11 @@ def _add_plan(sub) -> None:
     k.add_argument("--clearance", type=float, default=1.0, metavar="MM",
                    help="smallest distance kept between the tool and the printed part or the bed "
                         "(0: checked, contact allowed)")
-    k.add_argument("--no-collision", action="store_true",
-                   help="no collision checks (the report says so)")
+    k.add_argument("--collision", dest="collision", action="store_true", default=False,
+                   help="check the tool against the printed part and the bed and avoid contact "
+                        "(slow: about 1 ms per point, more where it must avoid)")
+    k.add_argument("--no-collision", dest="collision", action="store_false",
+                   help="no collision checks (the default for now; the report says so)")
     r = p.add_argument_group("output")
     r.add_argument("--max-lines", type=int, default=20000,
                    help="RAPID lines per module before the program is split (default 20000)")
@@ -373,7 +376,7 @@ def _run_plan(args, console: Console) -> int:
     from .collision import CollisionOptions
     from .pipeline import PlanOptions, plan_gcode, write_outputs
     opts = PlanOptions(
-        collision=CollisionOptions(enabled=not args.no_collision, clearance_mm=args.clearance),
+        collision=CollisionOptions(enabled=args.collision, clearance_mm=args.clearance),
         orient=OrientOptions(max_tilt_deg=args.max_tilt, joint_margin_deg=args.joint_margin,
                              wrist_margin_deg=args.wrist_margin, smooth_mm=args.smooth,
                              curve_mm=args.smooth_turn,

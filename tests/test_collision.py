@@ -152,7 +152,7 @@ def test_clearance_matches_brute_force_on_random_poses(dome):
 
 def test_dome_meeting_the_bed_plans_without_touching_it(dome):
     cell, traj = dome
-    opts = PlanOptions(collision=CollisionOptions(clearance_mm=0.0))
+    opts = PlanOptions(collision=CollisionOptions(enabled=True, clearance_mm=0.0))
     out, rep = _collision_stage(traj, cell, opts)
     assert rep.under_before_mm["min"] < -1.0          # the plain plan drives into the bed
     assert rep.unresolved_count == 0 and rep.points_moved > 0
@@ -181,7 +181,8 @@ def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
     tfile.write_text(tool)
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "planner", "-q", "plan", str(gcode), "-o", str(out),
-                        "--tool", str(tfile), "--clearance", "2.5"], capture_output=True,
+                        "--tool", str(tfile), "--collision", "--clearance", "2.5"],
+                       capture_output=True,
                        text=True)
     assert r.returncode == 3, r.stderr
     assert "collision (nozzle vs" in r.stderr

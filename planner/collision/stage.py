@@ -21,7 +21,9 @@ from .shapes import without_tip
 
 @dataclass(frozen=True)
 class CollisionOptions:
-    enabled: bool = True
+    # off by default until the check is fast enough for big files (README "Collision-aware
+    # printing": about 1 ms per point, 30 ms with avoidance); `nps plan --collision` turns it on
+    enabled: bool = False
     clearance_mm: float = 1.0           # smallest allowed distance tool to part / bed (0: contact ok)
     tip_exclude_mm: float = 1.5         # the nozzle within this of the tip may touch its bead
     cap_mm: float | None = None         # distances to the part above this are reported as this

@@ -47,7 +47,14 @@ def _add_normals(sub) -> None:
     p.add_argument("gcode", help="G-code file")
     p.add_argument("-o", "--output", help="CSV to write (default: PART.csv beside the G-code)")
     _add_normal_options(p)
+    _add_machine_option(p)
     p.set_defaults(func=_run_normals)
+
+
+def _add_machine_option(p) -> None:
+    p.add_argument("--machine", metavar="FILE",
+                   help="5-axis printer whose rotary words (A B C U V W) the G-code carries: name "
+                        "in models/machines or TOML file (README: 'Five-axis G-code')")
 
 
 def _add_normal_options(p) -> None:
@@ -73,9 +80,11 @@ def _normal_options(args):
 
 def _read(args, console: Console):
     from .gcode import read_gcode
+    from .machine import load_machine
+    machine = load_machine(args.machine) if getattr(args, "machine", None) else None
     bar = console.bar("read", "lines")
     try:
-        tp = read_gcode(args.gcode, progress=bar)
+        tp = read_gcode(args.gcode, progress=bar, machine=machine)
     finally:
         bar.close()
     for w in tp.warnings:
@@ -85,12 +94,12 @@ def _read(args, console: Console):
 
 def _run_normals(args, console: Console) -> int:
     from .export import write_points_csv
-    from .normals import estimate_normals
+    from .pipeline import plan_normals
     tp = _read(args, console)
     opts = _normal_options(args)
     bar = console.bar("normals")
     try:
-        nr = estimate_normals(tp, opts, progress=bar)
+        nr = plan_normals(tp, opts, progress=bar)
     finally:
         bar.close()
     for w in nr.warnings:
@@ -110,15 +119,46 @@ def _add_example(sub) -> None:
     p.add_argument("output", help="G-code file to write")
     p.add_argument("--surface", choices=sorted(SURFACES), default="sphere")
     p.add_argument("--outline", choices=sorted(OUTLINES), default="square")
-    p.add_argument("--size", type=float, default=40.0, metavar="MM")
+    p.add_argument("--size", type=float, default=None, metavar="MM",
+                   help="side of the part (default 40) or diameter of the vase (default 30)")
     p.add_argument("--normals-csv", help="also write the exact normals (x,y,z,i,j,k)")
+    from .synth_vase import VASES
+    g = p.add_argument_group("vases (instead of a surface: a continuous spiral wall on a solid bottom)")
+    g.add_argument("--vase", choices=VASES,
+                   help="straight cylinder, flared (wall leaning out 20 deg) or wavy (a rim rising "
+                        "and falling along the path); --size is then its diameter")
+    g.add_argument("--vase-layers", choices=("turns", "one"), default="turns",
+                   help="a layer-change comment per turn (slicers' vase mode) or one for the whole "
+                        "spiral (a script's output)")
+    m = p.add_argument_group("5-axis")
+    m.add_argument("--machine", metavar="FILE",
+                   help="write the part as this 5-axis machine's G-code (rotary words; the nozzle "
+                        "along the exact normal): name in models/machines or TOML file")
+    m.add_argument("--inverse-time", action="store_true",
+                   help="with --machine: feeds as G93 inverse time (default G94 mm/min)")
     p.set_defaults(func=_run_example)
 
 
 def _run_example(args, console: Console) -> int:
+    if args.machine:
+        from .machine import load_machine
+        from .synth5 import write_five_axis_example
+        info = write_five_axis_example(
+            args.output, load_machine(args.machine), inverse_time=args.inverse_time,
+            surface=args.surface, outline=args.outline, size_mm=args.size or 40.0,
+            normals_csv=args.normals_csv)
+        console.info(f"{args.output}: {info}")
+        return EXIT_OK
+    if args.inverse_time:
+        raise InputError("--inverse-time needs --machine")
     from .synth import write_example
-    info = write_example(args.output, surface=args.surface, outline=args.outline,
-                         size_mm=args.size, normals_csv=args.normals_csv)
+    from .synth_vase import write_vase
+    if args.vase:
+        info = write_vase(args.output, args.vase, radius_mm=0.5 * (args.size or 30.0),
+                          layers=args.vase_layers, normals_csv=args.normals_csv)
+    else:
+        info = write_example(args.output, surface=args.surface, outline=args.outline,
+                             size_mm=args.size or 40.0, normals_csv=args.normals_csv)
     console.info(f"{args.output}: {info}")
     return EXIT_OK
 
@@ -347,6 +387,15 @@ def _add_plan(sub) -> None:
                         "toppra's own solver (reference, slower on long paths)")
     t.add_argument("--lift", type=float, default=2.0, metavar="MM",
                    help="travel clearance above the printed part nearby (default 2)")
+    d = p.add_argument_group("point reduction (before timing)")
+    d.add_argument("--path-tol", type=float, default=0.02, metavar="MM",
+                   help="merge targets whose points stay this close to the merged move "
+                        "(default 0.02)")
+    d.add_argument("--orient-tol", type=float, default=0.2, metavar="DEG",
+                   help="... and whose tool orientation stays this close (default 0.2)")
+    d.add_argument("--min-move-ms", type=float, default=20.0, metavar="MS",
+                   help="no move shorter than this at its feed, except at a run end (default 20)")
+    d.add_argument("--no-reduce", action="store_true", help="keep every G-code point as a target")
     k = p.add_argument_group("collision")
     k.add_argument("--clearance", type=float, default=1.0, metavar="MM",
                    help="smallest distance kept between the tool and the printed part or the bed "
@@ -361,6 +410,9 @@ def _add_plan(sub) -> None:
                    help="RAPID lines per module before the program is split (default 20000)")
     r.add_argument("--extruder", choices=("ao", "triggspeed", "do", "none"), default="ao",
                    help="extruder control in RAPID (default ao)")
+    r.add_argument("--ao-step", type=float, default=0.01, metavar="FRACTION",
+                   help="a new extruder output value only where it changes by more than this "
+                        "(default 0.01)")
     r.add_argument("--no-rapid", action="store_true", help="write no RAPID program")
     r.add_argument("--timings", action="store_true",
                    help="record per-stage seconds in the report (the outputs then differ "
@@ -368,6 +420,7 @@ def _add_plan(sub) -> None:
     r.add_argument("--fix-z-drops", action="store_true",
                    help="repair moves whose Z falls to 0 far below their layer (a fork bug)")
     _add_normal_options(p)
+    _add_machine_option(p)
     p.set_defaults(func=_run_plan)
 
 
@@ -375,7 +428,10 @@ def _run_plan(args, console: Console) -> int:
     from .orient import OrientOptions
     from .collision import CollisionOptions
     from .pipeline import PlanOptions, plan_gcode, write_outputs
+    from .reduce import ReduceOptions
     opts = PlanOptions(
+        reduce=ReduceOptions(path_tol_mm=args.path_tol, orient_tol_deg=args.orient_tol,
+                             min_move_ms=args.min_move_ms, enabled=not args.no_reduce),
         collision=CollisionOptions(enabled=args.collision, clearance_mm=args.clearance),
         orient=OrientOptions(max_tilt_deg=args.max_tilt, joint_margin_deg=args.joint_margin,
                              wrist_margin_deg=args.wrist_margin, smooth_mm=args.smooth,
@@ -385,7 +441,8 @@ def _run_plan(args, console: Console) -> int:
         speed_mm_s=args.speed, speed_scale=args.speed_scale, vel_scale=args.vel_scale,
         tcp_acc_mm_s2=args.tcp_acc, acc_scale=args.acc_scale, corner_speed=args.corner_speed,
         lift_mm=args.lift, max_lines=args.max_lines, timing_solver=args.timing_solver,
-        extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops)
+        extruder=args.extruder, rapid=not args.no_rapid, fix_z_drops=args.fix_z_drops,
+        machine=args.machine, ao_step=args.ao_step)
     gcode = Path(args.gcode)
     outdir = Path(args.output) if args.output else gcode.with_name(gcode.stem + "_nps")
     bars: list = []

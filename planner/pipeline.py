@@ -6,7 +6,7 @@ atomically in one go. The CLI and notebooks call these; each stage stays usable 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -17,10 +17,13 @@ from .atomic import StagedOutputs
 from .cell import Cell, load_cell
 from .collision import CollisionOptions, CollisionReport
 from .errors import InfeasiblePlan, InputError
+from .file_normals import normals_from_file
+from .machine import load_machine
 from .gcode import read_gcode, z_drops
 from .normals import NormalOptions, Normals, estimate_normals
 from .orient import OrientOptions, OrientReport, plan_orientation
 from .progress import Progress
+from .reduce import ReduceOptions, ReduceReport, reduce_points
 from .timing import TimingLimits, TimingReport, TravelSpec, time_trajectory
 from .toolpath import Toolpath
 from .trajectory import Trajectory
@@ -57,10 +60,14 @@ class PlanOptions:
     extruder: str = "ao"                # ao | triggspeed | do | none
     rapid: bool = True                  # write the RAPID program (feasible plans only)
     fix_z_drops: bool = False           # repair the fork's Z-drop bug while reading
+    machine: str | None = None          # 5-axis machine (name in models/machines or TOML path)
+    reduce: ReduceOptions = ReduceOptions()  # point reduction between orientation and timing
+    ao_step: float = 0.01               # RAPID: a new extruder value only past this relative change
     collision: CollisionOptions = CollisionOptions()   # --clearance, --no-collision
 
     def validate(self) -> None:
         self.orient.validate()
+        self.reduce.validate()
         self.collision.validate()
         if self.extruder not in EXTRUDERS:
             raise InputError(f"--extruder must be one of {', '.join(EXTRUDERS)}")
@@ -80,6 +87,8 @@ class PlanOptions:
             raise InputError(f"--timing-solver must be one of {', '.join(TIMING_SOLVERS)}")
         if self.corner_speed not in CORNER_SPEEDS:
             raise InputError(f"--corner-speed must be one of {', '.join(CORNER_SPEEDS)}")
+        if not 0 <= self.ao_step < 1:
+            raise InputError(f"--ao-step must be a fraction in [0, 1), not {self.ao_step}")
         if self.max_lines < 100:
             raise InputError("--max-lines must be at least 100")
         if not 0 <= self.lift_mm < np.inf:
@@ -98,6 +107,8 @@ class PlanResult:
     timing: TimingReport | None
     stage_s: dict = field(default_factory=dict)
     travel_problem: str | None = None   # why a travel between runs cannot be planned
+    reduction: ReduceReport | None = None
+    rapid_warnings: list = field(default_factory=list)  # what the RAPID export could not make safe
     collision: CollisionReport | None = None
     clearance: object = None            # collision.Clearance per trajectory row (None: off)
 
@@ -113,6 +124,7 @@ class PlanResult:
     @property
     def warnings(self) -> list[str]:
         extra = [f"travel: {self.travel_problem}"] if self.travel_problem else []
+        extra += [f"rapid: {w}" for w in self.rapid_warnings]
         return list(self.toolpath.warnings) + list(self.normals.warnings) + extra
 
 
@@ -141,8 +153,12 @@ def timing_setup(cell: Cell, opts: PlanOptions = PlanOptions()) -> tuple[TimingL
         vel_scale=cell.vel_scale if opts.vel_scale is None else opts.vel_scale,
         feed_override_m_s=None if opts.speed_mm_s is None else opts.speed_mm_s * 1e-3,
         corner_path_speed=opts.corner_speed == "path")
+    # travel samples no closer than the shortest move at the travel speed cap
+    min_move_s = opts.reduce.min_move_ms * 1e-3 if opts.reduce.enabled else 0.0
+    step_m = max(TravelSpec.travel_step_m, TravelSpec.travel_speed_m_s * min_move_s)
     travel = TravelSpec(ik=lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
-                        fk=lambda q: tcp_fk(cell, q), clearance_m=opts.lift_mm * 1e-3)
+                        fk=lambda q: tcp_fk(cell, q), clearance_m=opts.lift_mm * 1e-3,
+                        travel_step_m=step_m, min_move_s=min_move_s)
     return limits, travel
 
 
@@ -160,6 +176,27 @@ def _refuse_z_drops(tp: Toolpath, gcode) -> None:
                          f"them to their layer's Z", str(gcode), int(tp.line[r]))
 
 
+def plan_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(),
+                 progress: Progress = None) -> Normals:
+    """The file's own tool directions where it gives them (5-axis, I J K), else estimated."""
+    if tp.tool_dir is None:
+        return estimate_normals(tp, opts, progress=progress)
+    return normals_from_file(tp, lambda t: estimate_normals(t, opts, progress=progress))
+
+
+def _note_steep_file_directions(nr: Normals, max_tilt_deg: float) -> Normals:
+    """The file's directions are what its printer did; a robot plan keeps to the tilt cone, so
+    say where that changes the nozzle's direction."""
+    tilt = np.degrees(np.arccos(np.clip(nr.normal[:, 2], -1.0, 1.0)))
+    steep = tilt > max_tilt_deg + 1e-9
+    if not steep.any():
+        return nr
+    msg = (f"tool directions: {int(steep.sum()):,} of {tilt.size:,} points tilt more than "
+           f"--max-tilt {max_tilt_deg:g} deg in the file (up to {tilt.max():.1f} deg): the plan "
+           f"holds them to the tilt cone")
+    return replace(nr, warnings=tuple(nr.warnings) + (msg,))
+
+
 def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
                progress_for: ProgressFactory = None) -> PlanResult:
     """Run every stage; an infeasible orientation stops before timing (no exception)."""
@@ -172,13 +209,16 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     stage_s["cell"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    tp = read_gcode(gcode, progress=bar("read"), fix_z_drops=opts.fix_z_drops)
+    machine = load_machine(opts.machine) if opts.machine else None
+    tp = read_gcode(gcode, progress=bar("read"), fix_z_drops=opts.fix_z_drops, machine=machine)
     stage_s["read"] = time.perf_counter() - t
     _refuse_z_drops(tp, gcode)
 
     t = time.perf_counter()
-    nr = estimate_normals(tp, opts.normals, progress=bar("normals"))
+    nr = plan_normals(tp, opts.normals, progress=bar("normals"))
     stage_s["normals"] = time.perf_counter() - t
+    if tp.tool_dir is not None:
+        nr = _note_steep_file_directions(nr, opts.orient.max_tilt_deg)
 
     t = time.perf_counter()
     traj, orep = plan_orientation(tp, nr, cell, opts.orient, progress=bar("orient"))
@@ -190,7 +230,11 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
 
     timing = None
     travel_problem = None
+    reduction = None
     if orep.unreachable_count == 0 and crep.unresolved_count == 0:
+        t = time.perf_counter()
+        traj, reduction = reduce_points(traj, opts.reduce)
+        stage_s["reduce"] = time.perf_counter() - t
         t = time.perf_counter()
         limits, travel = timing_setup(cell, opts)
         try:
@@ -213,7 +257,8 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     stage_s["collision"] += time.perf_counter() - t
     return PlanResult(gcode=Path(gcode), options=opts, toolpath=tp, normals=nr, cell=cell,
                       trajectory=traj, orient=orep, timing=timing, stage_s=stage_s,
-                      travel_problem=travel_problem, collision=crep, clearance=clear)
+                      travel_problem=travel_problem, reduction=reduction, collision=crep,
+                      clearance=clear)
 
 
 # ---- collision (planner/collision): a stage of its own between orientation and timing ----------
@@ -282,7 +327,8 @@ def rapid_cell(cell: Cell):
                      tool_mass_kg=cell.tool.mass_kg, tool_cog_mm=tuple(cell.tool.cog_m * 1e3),
                      wobj_mm=tuple(wobj[:3, 3] * 1e3),
                      wobj_quat_wxyz=tuple(kin.matrix_to_quat(wobj)),
-                     ao_signal=cell.extruder_ao, do_signal=cell.extruder_do)
+                     ao_signal=cell.extruder_ao, do_signal=cell.extruder_do,
+                     ao_scale=float(cell.rapid.get("ao_scale", 1.0)))
 
 
 def _limits(res: PlanResult) -> dict:
@@ -305,6 +351,7 @@ def _limits(res: PlanResult) -> dict:
 
 def build_plan_report(res: PlanResult, deterministic: bool = True):
     """The report dict and the arrays the HTML plots."""
+    from .reduce import move_rate_stats
     from .report import ReportArrays, build_report
     traj = res.trajectory
     rob = res.cell.robot
@@ -319,6 +366,10 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
     metrics = {"normal_corrections": int(res.normals.corrected),
                "layers": int(res.toolpath.n_layers), "runs": int(res.toolpath.n_runs),
                "orient": orient}
+    dwell = res.toolpath.dwell_s
+    if dwell is not None:
+        # G4 waits the G-code asks for; the timed plan (cycle_time_s) does not include them yet
+        metrics["dwells"] = {"rows": int(np.count_nonzero(dwell)), "total_s": float(dwell.sum())}
     if res.collision is not None:
         metrics["collision"] = collision_metrics(res.collision)
         unreachable = list(unreachable) + list(res.collision.unresolved)
@@ -327,6 +378,7 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
         tr = res.timing
         metrics["timing"] = tr.summary()
         metrics["cycle_time_s"] = tr.cycle_s
+        metrics["moves"] = move_rate_stats(traj)
         # the timing stage knows the speed along every segment (its grid), not only the segment
         # mean, so its figure replaces the per-segment estimate measured from the rows
         metrics["tcp_speed_error"] = {
@@ -347,6 +399,8 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
         dips = res.timing.dips.records(limit=1000)
         for d in dips:  # rows of the timed trajectory -> G-code lines, which a user can open
             d["gcode_line"] = int(line[d["start_row"]])
+    if res.reduction is not None:
+        metrics["reduction"] = res.reduction.summary()
     stage_s = dict(res.stage_s)
     stage_s.update({f"orient.{k}": v for k, v in res.orient.stage_s.items()})
     report = build_report(
@@ -389,9 +443,15 @@ def write_outputs(res: PlanResult, outdir: str | Path, stem: str | None = None,
     if res.feasible and res.options.rapid:
         traj = res.trajectory
         conf = kin.confdata(res.cell.robot, traj.q_rad)
+        res.rapid_warnings.clear()
+        settings = res.cell.rapid
         rapid_files = render_rapid(stem, traj, rapid_cell(res.cell), conf,
                                    max_lines=res.options.max_lines,
-                                   extruder=res.options.extruder)
+                                   extruder=res.options.extruder, ao_step=res.options.ao_step,
+                                   load_dir=settings.get("load_dir", "HOME:"),
+                                   scale_lag_s=settings.get("scale_lag_s", 0.0),
+                                   dip_lag_s=settings.get("dip_lag_s", 0.0),
+                                   notes=res.rapid_warnings)
     res.stage_s["rapid"] = time.perf_counter() - t
     report, arrays = build_plan_report(res, deterministic)
     staged = StagedOutputs()

@@ -1,4 +1,5 @@
-"""Surface normals of every extrusion point, layer by layer.
+"""Sheet normals of every extrusion point, layer by layer (the walls stage then replaces them
+where a layer is not a sheet lying on the part: see `planner.normals`).
 
 Planar layers get exactly (0, 0, 1). A non-planar layer is a height field over the bed, so its
 points are meshed by an XY Delaunay triangulation (plus points resampled along long segments, used
@@ -11,7 +12,8 @@ so those points get a local quadric fit of their neighbours instead.
 Method "fit" fits a quadric height field over `fit_radius_mm` around every point (KD-tree
 neighbours, weighted least squares, batched solves); it averages z noise away. With the default
 "delaunay" a layer whose measured z roughness exceeds `noise_switch_mm` switches to the fit, with a
-radius chosen from the measured noise and point density (a warning says so).
+radius chosen from the measured noise and point density (a warning says so); a wide fit is solved
+once per cell of a quarter radius.
 
 The seed's two corrections are options: `verify` (chords to the nearest x / y neighbours must be
 perpendicular to the normal, else the neighbours' mean normal) and `border_mm` (normals within this
@@ -27,8 +29,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from .progress import Progress
-from .toolpath import Toolpath
+from ..progress import Progress
+from ..toolpath import Toolpath
+from .walls import WALL_LAYER_SHARE, deposition_on_walls, layer_standing, wall_points
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -47,6 +50,7 @@ class NormalOptions:
     planar_tol_mm: float = 0.05       # a layer whose Z spread stays below this is planar
     noise_switch_mm: float = 0.004    # delaunay layers rougher than this use the fit (0 = never)
     noise_slope_rad: float = 0.002    # slope noise (rad) the noise-adapted fit radius aims at
+    walls: bool = True                # walls and spirals: deposition direction from the point beneath
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,7 @@ class Normals:
     planar_layer: np.ndarray    # (n_layers,) bool
     warnings: tuple[str, ...] = field(default_factory=tuple)
     outline: np.ndarray | None = None   # (M,) bool, point sits on an open fan (outline / hole edge)
+    wall: np.ndarray | None = None      # (M,) bool, direction from the point beneath (walls, spirals)
 
 
 # ---- small geometry helpers ------------------------------------------------------------------------
@@ -132,11 +137,17 @@ class _Fit:
     offset: np.ndarray      # (q,) |weighted centroid - query| / radius: one-sided neighbourhoods
 
 
+_EXPONENTS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3))
+
+
 def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: float,
-                 k: int | None = None, chunk: int = 20000, cubic: bool = False) -> _Fit:
+                 k: int | None = None, chunk: int = 20000, cubic: bool = False,
+                 coef: np.ndarray | None = None, residuals: bool = False) -> _Fit:
     """Weighted least-squares height field z = c + g.(dx,dy) + quadratic (+ cubic) terms around
     each query point. The quadratic terms take curvature out of the slope; cubic ones also the
     third-order bias that a wide (noise-averaging) radius picks up, at the price of more variance.
+    `coef` (q, terms), if given, receives the fitted coefficients (in units of the radius);
+    `rms` is computed only with `residuals` (NaN otherwise).
 
     Neighbours with their own ridge keep thin (collinear) neighbourhoods solvable: the slope across a
     single line of points stays 0, so its normal is the vertical tilted only along the line."""
@@ -146,7 +157,7 @@ def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: fl
     normal = np.empty((q, 3))
     rms, count, offset = np.empty(q), np.empty(q), np.empty(q)
     pad = np.vstack((cloud, np.zeros((1, 3))))
-    chunk = max(256, min(chunk, 1_000_000 // k))     # keep the (chunk, k, terms) blocks in cache-sized pieces
+    chunk = max(64, min(chunk, 250_000 // k))      # keep the (chunk, k) power arrays in cache-sized pieces
     for a in range(0, q, chunk):
         qq = query[a:a + chunk]
         d, idx = tree.query(qq[:, :2], k=k, distance_upper_bound=radius)
@@ -158,14 +169,24 @@ def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: fl
         v = (nb[..., 1] - qq[:, None, 1]) / radius
         dz = np.where(ok, nb[..., 2] - qq[:, None, 2], 0.0)
         u, v = np.where(ok, u, 0.0), np.where(ok, v, 0.0)
-        terms = [np.ones_like(u), u, v, u * u, u * v, v * v]
-        if cubic:
-            terms += [u * u * u, u * u * v, u * v * v, v * v * v]
-        A = np.stack(terms, axis=-1)
-        p = A.shape[-1]
-        Aw = A * w[..., None]
-        M = np.matmul(Aw.transpose(0, 2, 1), A)
-        rhs = np.matmul(Aw.transpose(0, 2, 1), dz[..., None])[..., 0]
+        # the normal equations from weighted moments sum(w u^i v^j): monomial products share
+        # them (28 sums for the cubic's 10 x 10 system) and no (chunk, k, terms) design matrix
+        # or batched product of tiny matrices is built
+        ex = _EXPONENTS[:10 if cubic else 6]
+        p = len(ex)
+        top = 2 * max(i + j for i, j in ex)
+        upow, vpow = [np.ones_like(u)], [np.ones_like(v)]
+        for _ in range(top):
+            upow.append(upow[-1] * u)
+            vpow.append(vpow[-1] * v)
+        wu = [w * x for x in upow]
+        mom = {(i, j): np.einsum("qk,qk->q", wu[i], vpow[j])
+               for i in range(top + 1) for j in range(top + 1 - i)}
+        M = np.empty((len(qq), p, p))
+        for x, (i1, j1) in enumerate(ex):
+            for y, (i2, j2) in enumerate(ex):
+                M[:, x, y] = mom[i1 + i2, j1 + j2]
+        rhs = np.stack([np.einsum("qk,qk->q", wu[i] * vpow[j], dz) for i, j in ex], axis=1)
         sw = w.sum(axis=1)
         cnt = ok.sum(axis=1)
         # higher terms need a spread of points; small neighbourhoods fall back to a plane
@@ -175,14 +196,57 @@ def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: fl
         ridge[:, 3:] = np.where(cnt >= 4 * p, 1e-4, 1e4)[:, None]
         M[:, np.arange(p), np.arange(p)] += ridge * sw[:, None]
         beta = np.linalg.solve(M, rhs[..., None])[..., 0]
+        if coef is not None:
+            coef[a:a + len(qq)] = beta
         g = beta[:, 1:3] / radius
         normal[a:a + len(qq)] = _unit(np.column_stack((-g[:, 0], -g[:, 1], np.ones(len(qq)))))
-        res = dz - np.matmul(A, beta[..., None])[..., 0]
-        dof = np.maximum(cnt - p, 1) / np.maximum(cnt, 1)
-        rms[a:a + len(qq)] = np.sqrt(np.sum(w * res * res, axis=1) / sw / dof)
+        if residuals:
+            res = dz - sum(beta[:, t, None] * upow[i] * vpow[j] for t, (i, j) in enumerate(ex))
+            dof = np.maximum(cnt - p, 1) / np.maximum(cnt, 1)
+            rms[a:a + len(qq)] = np.sqrt(np.sum(w * res * res, axis=1) / sw / dof)
+        else:
+            rms[a:a + len(qq)] = np.nan
         count[a:a + len(qq)] = cnt
         cu, cv = np.sum(w * u, axis=1) / sw, np.sum(w * v, axis=1) / sw
         offset[a:a + len(qq)] = np.hypot(cu, cv)
+    return _Fit(normal, rms, count, offset)
+
+
+_CENTRE_OFFSET = 0.1     # a cell's fit this one-sided (centroid offset / radius) is solved per point
+_CENTRE_RMS = 1.5        # ... and one whose residual is this many times the layer's median
+
+
+def _fit_at_centres(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: float,
+                    cubic: bool) -> _Fit:
+    """`_quadric_fit` for a wide radius, solved once per grid cell of radius / 4 (at one query point
+    of the cell) instead of at every point: each point takes the slope of its nearest centre's
+    polynomial at its own position. A wide fit's polynomial holds over a quarter radius, and its
+    neighbour lists are what cost."""
+    cell = radius / 4.0
+    key = np.floor(query[:, :2] / cell).astype(np.int64)
+    key -= key.min(axis=0)
+    _, first = np.unique(key[:, 0] * (int(key[:, 1].max()) + 1) + key[:, 1], return_index=True)
+    centres = query[np.sort(first)]
+    beta = np.empty((len(centres), 10 if cubic else 6))
+    f = _quadric_fit(cloud, tree, centres, radius, cubic=cubic, coef=beta, residuals=True)
+    _, near = cKDTree(centres[:, :2]).query(query[:, :2], k=1)
+    u = (query[:, 0] - centres[near, 0]) / radius
+    v = (query[:, 1] - centres[near, 1]) / radius
+    b = beta[near]
+    gu = b[:, 1] + 2 * b[:, 3] * u + b[:, 4] * v
+    gv = b[:, 2] + b[:, 4] * u + 2 * b[:, 5] * v
+    if cubic:
+        gu += 3 * b[:, 6] * u * u + 2 * b[:, 7] * u * v + b[:, 8] * v * v
+        gv += b[:, 7] * u * u + 2 * b[:, 8] * u * v + 3 * b[:, 9] * v * v
+    normal = _unit(np.column_stack((-gu / radius, -gv / radius, np.ones(len(query)))))
+    rms, count, offset = f.rms[near], f.count[near], f.offset[near]
+    # near the outline a one-sided polynomial, and at a crease of the surface (a residual well
+    # above the layer's typical one) a misfitting one, does not hold a quarter radius away:
+    # solve at those points themselves
+    edge = np.flatnonzero((offset > _CENTRE_OFFSET) | (rms > _CENTRE_RMS * np.median(f.rms)))
+    if len(edge):
+        fe = _quadric_fit(cloud, tree, query[edge], radius, cubic=cubic)
+        normal[edge], offset[edge], count[edge] = fe.normal, fe.offset, fe.count
     return _Fit(normal, rms, count, offset)
 
 
@@ -274,13 +338,15 @@ def _border(xyz: np.ndarray, normal: np.ndarray, outline: np.ndarray, band_mm: f
 class _Notes:
     degenerate: list = field(default_factory=list)
     noisy: list = field(default_factory=list)
+    walls: list = field(default_factory=list)
     outliers: list = field(default_factory=list)
     mesh_failed: list = field(default_factory=list)
 
 
 def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, layer: int,
-                   notes: _Notes) -> tuple[np.ndarray, np.ndarray]:
-    """Normals and open-fan flags of one non-planar layer's points `pts` (+ `extra` estimation points)."""
+                   notes: _Notes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normals, open-fan flags and standing-up flags (`walls.standing`) of one non-planar layer's
+    points `pts` (+ `extra` estimation points)."""
     # one point per XY position over the points and the resampled ones together: retraced lines
     # (ironing, repeated passes) would otherwise stack coincident estimation points, which Qhull
     # drops and which zero the neighbour spacing; at a shared position the real point is kept
@@ -303,14 +369,18 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
         # a lone line (or fewer than 3 points): neighbour fit tilts the normal along the line only
         notes.degenerate.append(layer)
         f = _quadric_fit(cloud, tree, real, max(r, 2 * opts.resample_mm))
-        return f.normal[inv], np.ones(len(pts), dtype=bool)
+        return f.normal[inv], np.ones(len(pts), dtype=bool), np.ones(len(pts), dtype=bool)
+    stands = layer_standing(cloud, tree, real)[inv] if opts.walls else np.zeros(len(pts), dtype=bool)
+    if stands.mean() > WALL_LAYER_SHARE:
+        # a wall layer: the walls stage gives every point its direction, no sheet to estimate
+        return np.tile(UP, (len(pts), 1)), np.ones(len(pts), dtype=bool), stands
     use_fit = opts.method == "fit"
     radius = r
     if not use_fit and opts.noise_switch_mm > 0 and nr >= 30:
         # roughness of the layer: quadric residual at a spread of sample points (real points only)
         rtree = cKDTree(real[:, :2])
         probe = real[np.linspace(0, nr - 1, min(nr, 300)).astype(np.int64)]
-        pf = _quadric_fit(real, rtree, probe, max(r, 1.5))
+        pf = _quadric_fit(real, rtree, probe, max(r, 1.5), residuals=True)
         noise = float(np.median(pf.rms))
         if noise > opts.noise_switch_mm:
             use_fit = True
@@ -321,17 +391,18 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
             radius = float(np.clip(want, r, 4 * r))
             notes.noisy.append((layer, noise, radius))
     if use_fit:
-        f = _quadric_fit(cloud, tree, real, radius, cubic=opts.method != "fit")
-        return f.normal[inv], (f.offset > 0.3)[inv]
+        fit = _fit_at_centres if radius >= 2.0 * opts.fit_radius_mm else _quadric_fit
+        f = fit(cloud, tree, real, radius, cubic=opts.method != "fit")
+        return f.normal[inv], (f.offset > 0.3)[inv], stands
     mesh = _mesh_normals(cloud, opts)
     if mesh is None:
         notes.mesh_failed.append(layer)
         f = _quadric_fit(cloud, tree, real, r)
-        return f.normal[inv], (f.offset > 0.3)[inv]
+        return f.normal[inv], (f.offset > 0.3)[inv], stands
     normal, open_fan = mesh[0][:nr].copy(), mesh[1][:nr]
     if open_fan.any():
         normal[open_fan] = _quadric_fit(cloud, tree, real[open_fan], r).normal
-    return normal[inv], open_fan[inv]
+    return normal[inv], open_fan[inv], stands
 
 
 def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progress: Progress = None) -> Normals:
@@ -357,6 +428,7 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
     sorder = np.argsort(seg_layer, kind="stable")
     sbounds = np.searchsorted(seg_layer[sorder], np.arange(-1, n_layers + 1))
     notes = _Notes()
+    stands = np.zeros(m, dtype=bool)
     corrected = 0
     done = 0
     jobs = []   # (layer, rows of its points) of the non-planar layers
@@ -389,7 +461,7 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         ss = seg[sorder[sbounds[li + 1]:sbounds[li + 2]]]
         extra = _resample(tp.xyz_mm[ss - 1], tp.xyz_mm[ss], opts.resample_mm)
         own = _Notes()   # per layer, merged in layer order: the warnings stay deterministic
-        n_l, o_l = _layer_normals(p, extra, opts, li, own)
+        n_l, o_l, st_l = _layer_normals(p, extra, opts, li, own)
         c = 0
         if opts.verify:
             n_l, c1 = _verify(p, n_l, opts.verify_dot)
@@ -397,14 +469,15 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         if opts.border_mm > 0:
             n_l, c1 = _border(p, n_l, o_l, opts.border_mm)
             c += c1
-        return n_l, o_l, c, own
+        return n_l, o_l, st_l, c, own
 
     # Qhull and most of numpy release the GIL: layers go two at a time on two cores
     workers = max(1, min(2, os.cpu_count() or 1, len(jobs)))
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        for (li, sel), (n_l, o_l, c, own) in zip(jobs, pool.map(one_layer, jobs)):
+        for (li, sel), (n_l, o_l, st_l, c, own) in zip(jobs, pool.map(one_layer, jobs)):
             normal[sel] = n_l
             outline[sel] = o_l
+            stands[sel] = st_l
             corrected += c
             for name in ("degenerate", "noisy", "outliers", "mesh_failed"):
                 getattr(notes, name).extend(getattr(own, name))
@@ -412,7 +485,27 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
             if progress:
                 progress(done, m)
     notes.outliers.sort()
+    wall = np.zeros(m, dtype=bool)
+    walls_lonely = 0
+    if opts.walls and jobs:
+        nonplanar_pt = np.zeros(m, dtype=bool)
+        for _, sel in jobs:
+            nonplanar_pt[sel] = True
+        wall = wall_points(lay, nonplanar_pt, normal, stands, n_layers)
+        if wall.any():
+            d_wall, defined, lonely = deposition_on_walls(tp, rows, wall)
+            at = np.flatnonzero(wall)[defined]
+            normal[at] = d_wall[defined]
+            wall[:] = False
+            wall[at] = True
+            notes.walls = sorted(set(lay[wall].tolist()))
+            walls_lonely = lonely
     warnings = []
+    if notes.walls:
+        extra_note = (f"; {walls_lonely:,} with nothing printed beneath them (vertical across the track)"
+                      if walls_lonely else "")
+        warnings.append(f"normals: layers {_ranges(notes.walls)}: walls or spirals ({int(wall.sum()):,} points): "
+                        f"deposition direction from the point beneath{extra_note}")
     if notes.degenerate:
         warnings.append(f"normals: layers {_ranges(notes.degenerate)}: points on a single line (or fewer "
                         f"than 3): normals from neighbours along the line")
@@ -428,7 +521,7 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         worst = max(x[1] for x in notes.outliers)
         warnings.append(f"normals: layers {_ranges([x[0] for x in notes.outliers])}: a few points off the "
                         f"layer plane (spread up to {worst:.2f} mm); layer treated as planar")
-    return Normals(rows, normal, corrected, planar, tuple(warnings), outline)
+    return Normals(rows, normal, corrected, planar, tuple(warnings), outline, wall)
 
 
 # ---- the seed's method (baseline) ------------------------------------------------------------------

@@ -92,9 +92,8 @@ class WindowSolver:
         q0c = np.clip(q0, lbx, ubx)
         if pin_first:
             lbx[0] = ubx[0] = q0[0]
-        if pin_last:
-            lbx[m - 1:] = q0[m - 1]
-            ubx[m - 1:] = q0[m - 1]
+        if pin_last:        # the copies after it stay free: they follow it by the joint steps
+            lbx[m - 1] = ubx[m - 1] = q0[m - 1]
         L2 = self.w.axis_smooth_mm ** 2
         E = np.zeros(max(n - 1, 1))
         Jw = np.zeros(max(n - 1, 1))

@@ -60,6 +60,17 @@ def binding_code(q: np.ndarray, lim: Limits, equivalents: bool) -> np.ndarray:
     return np.where(wrist, REACH_WRIST, joint_limit_code(np.minimum(j, 5))).astype(np.int8)
 
 
+def beyond_reach(cell, xyz_m: np.ndarray) -> np.ndarray:
+    """TCP points (wobj frame) farther from the J2 height on the J1 axis than the arm, wrist and
+    tool can stretch in any pose (a triangle-inequality bound on the OPW chain)."""
+    r = cell.robot
+    tcp = np.linalg.norm(np.asarray(cell.tool.tcp, float)[:3, 3])
+    reach = np.hypot(r.a1, r.b) + r.c2 + np.hypot(r.c3, r.a2) + r.c4 + tcp
+    w = np.asarray(cell.wobj, float)
+    p = xyz_m @ w[:3, :3].T + w[:3, 3]
+    return np.linalg.norm(p - [0.0, 0.0, r.c1], axis=1) > reach * (1 + 1e-9)
+
+
 def classify(cell, lim: Limits, xyz_m: np.ndarray, q: np.ndarray, axis: np.ndarray,
              dstar: np.ndarray, branch: np.ndarray, max_tilt_deg: float,
              chunk: int = 500) -> tuple[np.ndarray, np.ndarray]:
@@ -67,6 +78,14 @@ def classify(cell, lim: Limits, xyz_m: np.ndarray, q: np.ndarray, axis: np.ndarr
     F = len(xyz_m)
     codes = np.zeros(F, np.int8)
     alone = np.zeros(F, bool)
+    far = beyond_reach(cell, xyz_m)
+    if far.any():       # certainly out of reach: no IK sweep needed to say so
+        codes[far] = REACH_POSITION
+        near = np.flatnonzero(~far)
+        if near.size:
+            codes[near], alone[near] = classify(cell, lim, xyz_m[near], q[near], axis[near],
+                                                dstar[near], branch[near], max_tilt_deg, chunk)
+        return codes, alone
     tmax = np.radians(max_tilt_deg)
     wide = [t for t in (tmax + np.radians(15), tmax + np.radians(30), np.radians(85)) if t > tmax]
     for a in range(0, F, chunk):

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..trajectory import REACH_POSITION
 from .classify import classify
 from .plan import RunPlan, Strategy, attempt
 from .runs import group_bounds, rows_of_groups
@@ -78,10 +79,14 @@ def search(cell, opts, lim, xyz_mm: np.ndarray, n: np.ndarray, dstar: np.ndarray
     # a sweep) is tried without the repair: the strategies' own poses may still find that point,
     # but solving NLPs around it would only burn time
     bad = np.flatnonzero(plan.slack < 0)
-    _, alone = classify(cell, lim, xyz_mm[bad] * 1e-3, plan.q[bad], plan.R[bad][:, :, 2],
-                        dstar[bad], plan.branch[bad], opts.max_tilt_deg)
+    code, alone = classify(cell, lim, xyz_mm[bad] * 1e-3, plan.q[bad], plan.R[bad][:, :, 2],
+                           dstar[bad], plan.branch[bad], opts.max_tilt_deg)
     hopeless = set(np.unique(group[bad[~alone]]).tolist())
     found.hopeless_runs = len(hopeless)
+    # a point that no tool axis reaches at all (not even outside the cone) cannot be planned by
+    # any strategy: its runs are not searched (a part placed out of reach fails fast)
+    dead = set(np.unique(group[bad[code == REACH_POSITION]]).tolist())
+    fail = np.array([g for g in fail if g not in dead], np.int64)
     for strat in _ladder(opts):
         if fail.size == 0:
             break

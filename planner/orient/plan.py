@@ -9,7 +9,7 @@ listed in the report; the CLI decides (exit 3).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -25,7 +25,7 @@ from .options import OrientOptions, OrientReport
 from .place import place
 from .repair import RepairBudget, RefineWeights, RepairCounts, repair
 from .runs import arc_steps_mm, blocks, cumulative_s, group_bounds, groups_of
-from .spin import Limits, choose_branches, continue_runs, plan_spins, score_deg
+from .spin import Limits, choose_branches, flange_targets, plan_spins, score_deg
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,7 @@ def attempt(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.nd
     if method == "seed":
         R = seed_axes_rotation(n)
         axis = R[:, :, 2]
-        qall = kin.ik(robot, _flange(cell, xyz_m, R))
+        qall = kin.ik(robot, flange_targets(cell, xyz_m, R))
         b_run, _ = choose_branches(score_deg(qall, lim_choice), group, strategy.exclude)
         branch = np.repeat(b_run, group_bounds(group)[1])
         q = pick_branch_q(qall, branch)
@@ -109,11 +109,6 @@ def attempt(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.nd
             R = R.copy()
             R[refined] = (np.linalg.inv(np.asarray(cell.wobj, float)) @ T)[:, :3, :3]
     return RunPlan(R, q, branch, slack_deg(q, lim), refined, stations, counts)
-
-
-def _flange(cell, xyz_m, R):
-    from .spin import flange_targets
-    return flange_targets(cell, xyz_m, R)
 
 
 def plan_orientation(tp: Toolpath, normals, cell, opts: OrientOptions = OrientOptions(),

@@ -17,7 +17,7 @@ points are left to the next strategy of the search (planner.orient.search).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np

@@ -28,7 +28,6 @@ class Found:
     rescued: dict = field(default_factory=dict)   # strategy name -> runs it made feasible
     splits: dict = field(default_factory=dict)    # point index -> (R, q, branch) of the next
                                                   # part's start (the repeated point)
-    hopeless_runs: int = 0                        # runs with a point not reachable alone
 
 
 def stricter_cones(max_tilt_deg: float) -> list[float]:
@@ -82,7 +81,6 @@ def search(cell, opts, lim, xyz_mm: np.ndarray, n: np.ndarray, dstar: np.ndarray
     code, alone = classify(cell, lim, xyz_mm[bad] * 1e-3, plan.q[bad], plan.R[bad][:, :, 2],
                            dstar[bad], plan.branch[bad], opts.max_tilt_deg)
     hopeless = set(np.unique(group[bad[~alone]]).tolist())
-    found.hopeless_runs = len(hopeless)
     # a point that no tool axis reaches at all (not even outside the cone) cannot be planned by
     # any strategy: its runs are not searched (a part placed out of reach fails fast)
     dead = set(np.unique(group[bad[code == REACH_POSITION]]).tolist())

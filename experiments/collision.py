@@ -38,11 +38,12 @@ def run(name, tp, nr, cell, clearance_mm):
     traj, orep = plan_orientation(tp, nr, cell, oo)
     t_orient = time.perf_counter() - t
     t = time.perf_counter()
-    out, rep = _collision_stage(traj, cell, PlanOptions(
+    out, rep, part = _collision_stage(traj, cell, PlanOptions(
         orient=oo, collision=CollisionOptions(enabled=True, clearance_mm=clearance_mm)))
     t_coll = time.perf_counter() - t
     from planner.collision import final_clearance
-    after = final_clearance(out, cell, CollisionOptions(enabled=True, clearance_mm=clearance_mm))
+    after = final_clearance(out, cell, CollisionOptions(enabled=True, clearance_mm=clearance_mm),
+                            part)
     d = after.distance_m * 1e3
     return {"part": name, "points": len(traj),
             "min before mm": rep.under_before_mm["min"], "rows under before": rep.under_before_mm["rows"],

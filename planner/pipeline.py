@@ -248,12 +248,13 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     stage_s["orient"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    traj, crep = _collision_stage(traj, cell, opts)
+    traj, crep, part = _collision_stage(traj, cell, opts)
     stage_s["collision"] = time.perf_counter() - t
 
     timing = None
     travel_problem = None
     reduction = None
+    clear = None
     if orep.unreachable_count == 0 and crep.unresolved_count == 0:
         t = time.perf_counter()
         traj, reduction = reduce_points(traj, opts.reduce)
@@ -263,7 +264,8 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
         try:
             traj, timing = time_trajectory(traj, limits, travel, solver=opts.timing_solver,
                                            progress=bar("timing"))
-            traj, timing = _lift_travels(traj, timing, cell, opts, crep, limits, travel)
+            traj, timing, clear = _lift_travels(traj, timing, cell, opts, crep, limits, travel,
+                                                part)
         except InfeasiblePlan as e:
             # the path is reachable but a move between runs is not: same outcome as unreachable
             # points (exit 3, report, no RAPID), with the reason in the report
@@ -276,7 +278,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
                              int(tp.line[traj.source_row[row]])) from e
         stage_s["timing"] = time.perf_counter() - t
     t = time.perf_counter()
-    clear = _final_clearance(traj, cell, opts, crep)
+    clear = _final_clearance(traj, cell, opts, crep, part, clear)
     stage_s["collision"] += time.perf_counter() - t
     return PlanResult(gcode=Path(gcode), options=opts, toolpath=tp, normals=nr, cell=cell,
                       trajectory=traj, orient=orep, timing=timing, stage_s=stage_s,
@@ -296,32 +298,33 @@ def _collision_stage(traj: Trajectory, cell: Cell, opts: PlanOptions):
 
     def joint_ok(q):
         return np.all((q >= lo) & (q <= hi), axis=1) & (np.abs(q[:, 4]) >= wrist)
-    traj, crep, _ = check_and_avoid(traj, cell, opts.collision,
-                                    lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
-                                    o.max_tilt_deg, joint_ok)
-    return traj, crep
+    traj, crep, _, part = check_and_avoid(traj, cell, opts.collision,
+                                          lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
+                                          o.max_tilt_deg, joint_ok)
+    return traj, crep, part
 
 
-def _lift_travels(traj, timing, cell, opts, crep, limits, travel):
-    """Travels whose tool body comes under the clearance fly again, higher (twice at most)."""
+def _lift_travels(traj, timing, cell, opts, crep, limits, travel, part):
+    """Travels whose tool body comes under the clearance fly again, higher (twice at most);
+    also returns the clearance of the trajectory returned (None if not measured)."""
     from dataclasses import replace as _replace
     from .collision import final_clearance
     c = opts.collision
     if not c.enabled or not cell.tool.collision:
-        return traj, timing
+        return traj, timing, None
     lift = opts.lift_mm
-    for _ in range(2):
-        clear = final_clearance(traj, cell, c)
+    for attempt in range(3):
+        clear = final_clearance(traj, cell, c, part)
         travel_rows = traj.source_row < 0
         short = clear.distance_m[travel_rows] * 1e3
-        if not short.size or short.min() >= c.clearance_mm:
+        if attempt == 2 or not short.size or short.min() >= c.clearance_mm:
             break
         lift += c.clearance_mm - float(short.min()) + 1.0
         crep.travel_lift_mm = lift
         traj, timing = time_trajectory(_untimed(traj), limits,
                                        _replace(travel, clearance_m=lift * 1e-3),
                                        solver=opts.timing_solver)
-    return traj, timing
+    return traj, timing, clear
 
 
 def _untimed(traj: Trajectory) -> Trajectory:
@@ -334,9 +337,10 @@ def _untimed(traj: Trajectory) -> Trajectory:
     return Trajectory(**fields)
 
 
-def _final_clearance(traj, cell, opts, crep):
+def _final_clearance(traj, cell, opts, crep, part, clear=None):
     from .collision import final_clearance, summarise
-    clear = final_clearance(traj, cell, opts.collision)
+    if clear is None or len(clear.distance_m) != len(traj):
+        clear = final_clearance(traj, cell, opts.collision, part)
     summarise(crep, traj, clear)
     return clear
 

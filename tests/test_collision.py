@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import collision_parts as cp  # noqa: E402
 
 from planner.cell import load_cell, load_tool  # noqa: E402
-from planner.collision import (CollisionOptions, TimeForest, bead_samples, clearance,  # noqa: E402
+from planner.collision import (CollisionOptions, bead_samples, build_grid, clearance,  # noqa: E402
                                tool_shapes)
 from planner.collision.stage import printing_rows  # noqa: E402
 from planner.errors import InputError  # noqa: E402
@@ -122,7 +122,7 @@ def test_clearance_matches_brute_force_on_random_poses(dome):
     opts = CollisionOptions()
     shapes = tool_shapes(cell, opts)
     beads = bead_samples(traj)
-    forest = TimeForest(beads, block=256)     # small blocks: several trees per query
+    grid = build_grid(beads)
     rng = np.random.default_rng(7)
     cap = 3.0e-3
     K = 16
@@ -137,7 +137,7 @@ def test_clearance_matches_brute_force_on_random_poses(dome):
     quat = matrix_to_quat(Rm)
     xyz = traj.xyz_m[rows] + rng.uniform(0.5e-3, 4e-3, (K, 1)) * [0, 0, 1]
     printing = np.zeros(K, bool)              # whole tool, cone tip included
-    got = clearance(xyz, quat, rows, printing, shapes, beads, forest, cap).distance_m
+    got = clearance(xyz, quat, rows, printing, shapes, grid, cap).distance_m
     want = np.array([_brute(shapes.whole, shapes.names, xyz[k], quat[k], beads, rows[k], cap)
                      for k in range(K)])
     near = (want > 0) & (want < cap - 1e-4)
@@ -153,13 +153,13 @@ def test_clearance_matches_brute_force_on_random_poses(dome):
 def test_dome_meeting_the_bed_plans_without_touching_it(dome):
     cell, traj = dome
     opts = PlanOptions(collision=CollisionOptions(enabled=True, clearance_mm=0.0))
-    out, rep = _collision_stage(traj, cell, opts)
+    out, rep, _ = _collision_stage(traj, cell, opts)
     assert rep.under_before_mm["min"] < -1.0          # the plain plan drives into the bed
     assert rep.unresolved_count == 0 and rep.points_moved > 0
     shapes = tool_shapes(cell, opts.collision)
     beads = bead_samples(out)
     c = clearance(out.xyz_m, out.quat_wxyz, np.arange(len(out)), printing_rows(out), shapes,
-                  beads, TimeForest(beads), 1e-3)
+                  build_grid(beads), 1e-3)
     assert c.distance_m.min() >= -1e-9
     assert np.all(out.tilt_deg <= 40 + 1e-6)
 

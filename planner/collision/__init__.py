@@ -4,11 +4,12 @@ The stage runs after orientation (`check_and_avoid`) and again over the timed tr
 (`final_clearance`); it is a pure function over `Trajectory` and the cell.
 """
 from .clearance import Clearance, ToolShapes, clearance
-from .part import Beads, TimeForest, bead_samples
+from .grid import BeadGrid, build_grid
+from .part import Beads, bead_samples
 from .shapes import Primitive, parse_collision, without_tip
 from .stage import (CollisionOptions, CollisionReport, check_and_avoid, final_clearance,
                     summarise, tool_shapes)
 
 __all__ = ["Beads", "Clearance", "CollisionOptions", "CollisionReport", "Primitive",
-           "TimeForest", "ToolShapes", "bead_samples", "check_and_avoid", "clearance",
+           "BeadGrid", "build_grid", "ToolShapes", "bead_samples", "check_and_avoid", "clearance",
            "final_clearance", "parse_collision", "summarise", "tool_shapes", "without_tip"]

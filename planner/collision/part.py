@@ -1,6 +1,5 @@
-"""The printed part as it grows: bead samples stamped with the trajectory row that lays them, and
-a forest of k-d trees over time blocks that answers "which samples printed up to row r lie near
-this point" without touching anything printed later.
+"""The printed part as it grows: bead samples stamped with the trajectory row that lays them
+(grid.py bins them for the clearance queries).
 
 A bead is a stadium (width w from the extruded filament, height h = the layer height) swept along
 each extruding segment; it is sampled every `spacing` along the path by balls: a bead much wider
@@ -10,10 +9,9 @@ sqrt(r^2 + (spacing/2)^2) - r: the model is the balls, and the clearance is exac
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..trajectory import Trajectory
 
@@ -66,12 +64,15 @@ def bead_samples(traj: Trajectory, spacing_mm: float = 1.0, height_mm: float | N
     side_n = np.linalg.norm(side, axis=1, keepdims=True)
     side = np.where(side_n > 1e-9, side / np.maximum(side_n, 1e-12), [0.0, 0.0, 0.0])
     n_per = np.maximum(1, np.ceil(length * 1e3 / spacing_mm).astype(np.int64))
-    # samples at fractions k / n, k = 0..n of every segment (the start shared with the segment
-    # before is repeated: harmless, and a run's first point gets its ball)
-    counts = n_per + 1
+    # samples at fractions k / n of every segment, k = 1..n, and k = 0 too where the segment
+    # does not continue the one before (a run's first point gets its ball; elsewhere the start
+    # is the end of the segment before, sampled there)
+    cont = np.zeros(len(rows), bool)
+    cont[1:] = rows[1:] == rows[:-1] + 1
+    counts = n_per + ~cont
     seg_of = np.repeat(np.arange(len(rows)), counts)
     first = np.cumsum(counts) - counts
-    k = np.arange(seg_of.size) - first[seg_of]
+    k = np.arange(seg_of.size) - first[seg_of] + cont[seg_of]
     frac = k / n_per[seg_of]
     centre = a[seg_of] + seg[seg_of] * frac[:, None]
     wide = (w[seg_of] - h) > h
@@ -85,69 +86,3 @@ def bead_samples(traj: Trajectory, spacing_mm: float = 1.0, height_mm: float | N
     return Beads(xyz_m=xyz[order], radius_m=rad[order],
                  row=rows[src].astype(np.int64), layer=traj.layer[rows[src]].astype(np.int32),
                  height_mm=h)
-
-
-@dataclass
-class TimeForest:
-    """k-d trees over aligned blocks of samples in print order: the samples printed up to a row
-    are the union of at most log2(S / block) whole trees plus part of one block, so a query never
-    wades through material printed later (the next layers stand right over the tip)."""
-    beads: Beads
-    block: int = 2048
-    _trees: dict = field(default_factory=dict)
-
-    def _tree(self, level: int, index: int) -> cKDTree:
-        key = (level, index)
-        t = self._trees.get(key)
-        if t is None:
-            size = self.block << level
-            t = self._trees[key] = cKDTree(self.beads.xyz_m[index * size:(index + 1) * size])
-        return t
-
-    def pairs(self, centres: np.ndarray, radius: np.ndarray, up_to_row: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
-        """(query index, sample index) of every sample within radius (Q,) of centres (Q, 3)
-        laid by a row <= up_to_row (Q,)."""
-        n_before = np.searchsorted(self.beads.row, up_to_row, side="right")
-        full = n_before // self.block
-        qs, ss = [], []
-
-        def run(qidx, level, index, base, limit=None):
-            if qidx.size == 0:
-                return
-            lists = self._tree(level, index).query_ball_point(centres[qidx], radius[qidx])
-            lens = np.fromiter(map(len, lists), dtype=np.int64, count=len(lists))
-            if lens.sum() == 0:
-                return
-            s = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists if x]) + base
-            q = np.repeat(qidx, lens)
-            if limit is not None:
-                ok = s < limit[np.repeat(np.arange(len(qidx)), lens)]
-                q, s = q[ok], s[ok]
-            qs.append(q)
-            ss.append(s)
-
-        top = int(full.max()).bit_length() if len(full) else 0
-        for level in range(top):
-            uses = np.flatnonzero((full >> level) & 1)
-            if uses.size == 0:
-                continue
-            index = (full[uses] >> (level + 1)) << 1      # the aligned tree of this level
-            order = np.argsort(index, kind="stable")
-            uses, index = uses[order], index[order]
-            cuts = np.flatnonzero(np.diff(index)) + 1
-            for grp in np.split(np.arange(len(uses)), cuts):
-                i = int(index[grp[0]])
-                run(uses[grp], level, i, i * (self.block << level))
-        # the part of the last block printed so far
-        tail = np.flatnonzero(n_before > full * self.block)
-        if tail.size:
-            order = np.argsort(full[tail], kind="stable")
-            tail = tail[order]
-            cuts = np.flatnonzero(np.diff(full[tail])) + 1
-            for grp in np.split(tail, cuts):
-                i = int(full[grp[0]])
-                run(grp, 0, i, i * self.block, n_before[grp])
-        if not qs:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        return np.concatenate(qs), np.concatenate(ss)

@@ -15,7 +15,8 @@ from ..errors import InputError
 from ..kinematics import branch_of, matrix_to_quat, quat_to_matrix
 from ..trajectory import REACH_COLLISION, REACH_OK, Trajectory
 from .clearance import AGAINST_BED, Clearance, ToolShapes, clearance
-from .part import Beads, TimeForest, bead_samples
+from .grid import BeadGrid, build_grid
+from .part import bead_samples
 from .shapes import without_tip
 
 
@@ -70,6 +71,34 @@ class CollisionReport:
     @property
     def unresolved_count(self) -> int:
         return len(self.unresolved)
+
+
+@dataclass(frozen=True)
+class PrintedPart:
+    """The part as the orientation stage's trajectory lays it: its bead grid (stamped with that
+    trajectory's rows) and the toolpath row of each of those rows, so later trajectories of the
+    same print (reduced, timed, with travels) are checked against the same part."""
+    grid: BeadGrid
+    source_row: np.ndarray
+
+    def rows_of(self, traj: Trajectory) -> np.ndarray | None:
+        """For each row of traj, the last row of the part's trajectory printed by then (travel
+        rows: the extrusion row before them); None where traj is not a print of this part."""
+        src = np.asarray(traj.source_row, np.int64)
+        mine = self.source_row
+        if len(mine) and np.any(np.diff(mine) <= 0):
+            return None
+        pos = np.minimum(np.searchsorted(mine, src), max(len(mine) - 1, 0))
+        found = (src >= 0) & (len(mine) > 0)
+        found[found] &= mine[pos[found]] == src[found]
+        if np.any((src >= 0) & ~found):
+            return None
+        return np.maximum.accumulate(np.where(found, pos, -1))
+
+
+def printed_part(traj: Trajectory, opts: "CollisionOptions") -> PrintedPart:
+    return PrintedPart(build_grid(bead_samples(traj, opts.sample_mm)),
+                       np.asarray(traj.source_row, np.int64).copy())
 
 
 def tool_shapes(cell, opts: CollisionOptions) -> ToolShapes:
@@ -162,25 +191,27 @@ def _weights(seg, group, s_mm, ramp_mm):
 
 
 def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt_deg: float,
-                    joint_ok) -> tuple[Trajectory, CollisionReport, Clearance]:
+                    joint_ok) -> tuple[Trajectory, CollisionReport, Clearance | None,
+                                        PrintedPart | None]:
     """Clearance of every pose of the orientation stage's trajectory and avoidance below the
     limit. `ik(xyz_m, quat, q_near) -> q` re-solves on q_near's branch (NaN where none);
-    `joint_ok(q) -> bool (K,)` says whether joints keep the margins."""
+    `joint_ok(q) -> bool (K,)` says whether joints keep the margins. Also returns the part
+    model, for `final_clearance` of the timed trajectory."""
     opts.validate()
     t0 = time.perf_counter()
     rep = CollisionReport(enabled=opts.enabled, clearance_mm=opts.clearance_mm,
                           cap_mm=opts.cap)
     if not opts.enabled or not cell.tool.collision:
-        return traj, rep, None
+        return traj, rep, None, None
     shapes = tool_shapes(cell, opts)
-    beads = bead_samples(traj, opts.sample_mm)
-    forest = TimeForest(beads)
+    part = printed_part(traj, opts)
+    grid = part.grid
     rows_all = np.arange(len(traj))
     printing = printing_rows(traj)
     cap, limit = opts.cap * 1e-3, opts.clearance_mm * 1e-3
 
     def measure(rows, xyz, quat):
-        return clearance(xyz, quat, rows, printing[rows], shapes, beads, forest, cap)
+        return clearance(xyz, quat, rows, printing[rows], shapes, grid, cap)
 
     before = measure(rows_all, traj.xyz_m, traj.quat_wxyz)
     rep.stage_s["check"] = time.perf_counter() - t0
@@ -269,24 +300,36 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
         rep.extra_deviation_mean_deg = float(extra.mean())
         rep.extra_deviation_max_deg = float(extra.max())
     out = replace(traj, quat_wxyz=quat, q_rad=q, tilt_deg=_tilt_deg(R), unreachable=code)
-    after = measure(rows_all, out.xyz_m, out.quat_wxyz) if moved.any() else before
+    after = before
+    if moved.any():     # only moved poses changed (the part is laid by positions alone)
+        m = np.flatnonzero(moved)
+        c = measure(m, out.xyz_m[m], out.quat_wxyz[m])
+        after = Clearance(*(getattr(before, f).copy() for f in
+                            ("distance_m", "shape", "against", "layer")))
+        for f in ("distance_m", "shape", "against", "layer"):
+            getattr(after, f)[m] = getattr(c, f)
     names = shapes.names
     rep.unresolved = [{"index": int(i), "layer": int(traj.layer[i]),
                        "xyz_mm": [float(v) for v in traj.xyz_m[i] * 1e3],
                        "reason": "collision", "clearance_mm": float(after.distance_m[i] * 1e3),
                        "what": after.describe(int(i), names)}
                       for i in unresolved_rows[:10_000]]
-    return out, rep, after
+    return out, rep, after, part
 
 
-def final_clearance(traj: Trajectory, cell, opts: CollisionOptions) -> Clearance | None:
-    """Clearance of every row of the timed trajectory (travel rows with the whole tool)."""
+def final_clearance(traj: Trajectory, cell, opts: CollisionOptions,
+                    part: PrintedPart | None = None) -> Clearance | None:
+    """Clearance of every row of the timed trajectory (travel rows with the whole tool), against
+    `part` (the orientation stage's part model) where given, else the part traj lays."""
     if not opts.enabled or not cell.tool.collision:
         return None
     shapes = tool_shapes(cell, opts)
-    beads = bead_samples(traj, opts.sample_mm)
-    return clearance(traj.xyz_m, traj.quat_wxyz, np.arange(len(traj)), printing_rows(traj),
-                     shapes, beads, TimeForest(beads), opts.cap * 1e-3)
+    up_to = part.rows_of(traj) if part is not None else None
+    if up_to is None:
+        part = printed_part(traj, opts)
+        up_to = np.arange(len(traj))
+    return clearance(traj.xyz_m, traj.quat_wxyz, up_to, printing_rows(traj),
+                     shapes, part.grid, opts.cap * 1e-3)
 
 
 def summarise(rep: CollisionReport, traj: Trajectory, c: Clearance | None) -> None:

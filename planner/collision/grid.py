@@ -1,0 +1,97 @@
+"""The printed part as a time-stamped grid: bead balls binned into cubic cells, and cells into
+blocks of BLOCK^3 cells. Inside a cell the balls are sorted by the row that lays them, so "what is
+printed up to row r" is a prefix of every cell (exact in time, nothing printed later is looked
+at); every cell and block keeps the earliest row of its balls (empty before that) and a sphere
+around its balls (a lower bound on the distance to any of them).
+
+The cell size follows the bead spacing (1 mm) and grows on very large parts so the dense cell
+arrays stay under MAX_CELLS.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .part import Beads
+
+BLOCK = 4                 # cells per block side
+MAX_CELLS = 4_000_000
+NEVER = np.iinfo(np.int64).max
+
+
+@dataclass(frozen=True)
+class BeadGrid:
+    origin_m: np.ndarray       # (3,) corner of cell (0, 0, 0)
+    cell_m: float
+    dims: np.ndarray           # (3,) int64 cells per axis (a multiple of BLOCK)
+    start: np.ndarray          # (C + 1,) int64: balls of cell c are [start[c], start[c + 1])
+    xyz_m: np.ndarray          # (S, 3) ball centres in cell order, then row order
+    radius_m: np.ndarray       # (S,)
+    row: np.ndarray            # (S,) int64
+    layer: np.ndarray          # (S,) int32
+    cell_first: np.ndarray     # (C,) earliest row of the cell's balls (NEVER if none)
+    cell_centre: np.ndarray    # (C, 3) centre of the box around the cell's ball centres
+    cell_reach: np.ndarray     # (C,) half diagonal of that box + largest ball radius in it
+    block_first: np.ndarray    # (B,) the same per block
+    block_centre: np.ndarray   # (B, 3)
+    block_reach: np.ndarray    # (B,)
+
+    def __len__(self) -> int:
+        return int(self.row.shape[0])
+
+
+def _boxes(key: np.ndarray, n: int, xyz: np.ndarray, rad: np.ndarray, row: np.ndarray):
+    """Per group 0..n-1 (key sorted or not): earliest row, centre of the box around the members'
+    centres and its half diagonal plus the largest radius."""
+    first = np.full(n, NEVER, np.int64)
+    np.minimum.at(first, key, row)
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    for k in range(3):
+        np.minimum.at(lo[:, k], key, xyz[:, k])
+        np.maximum.at(hi[:, k], key, xyz[:, k])
+    rmax = np.zeros(n)
+    np.maximum.at(rmax, key, rad)
+    empty = first == NEVER
+    lo[empty] = 0.0
+    hi[empty] = 0.0
+    centre = (lo + hi) / 2
+    reach = np.linalg.norm(hi - lo, axis=1) / 2 + rmax
+    return first, centre, reach
+
+
+def build_grid(beads: Beads, cell_mm: float = 1.0) -> BeadGrid:
+    """Bin the bead balls; cost O(S log S)."""
+    S = len(beads)
+    if S == 0:
+        z3 = np.zeros((0, 3))
+        return BeadGrid(np.zeros(3), cell_mm * 1e-3, np.zeros(3, np.int64),
+                        np.zeros(1, np.int64), z3, np.zeros(0), np.zeros(0, np.int64),
+                        np.zeros(0, np.int32), np.zeros(0, np.int64), z3, np.zeros(0),
+                        np.zeros(0, np.int64), z3, np.zeros(0))
+    lo = beads.xyz_m.min(axis=0)
+    hi = beads.xyz_m.max(axis=0)
+    span = hi - lo
+    g = cell_mm * 1e-3
+    while np.prod(np.ceil(span / g + 1) + BLOCK) > MAX_CELLS:
+        g *= 1.25
+    dims = ((np.floor(span / g).astype(np.int64) + 1 + BLOCK - 1) // BLOCK) * BLOCK
+    ijk = np.minimum(np.floor((beads.xyz_m - lo) / g).astype(np.int64), dims - 1)
+    cell = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    C = int(np.prod(dims))
+    order = np.lexsort((beads.row, cell))
+    cell = cell[order]
+    xyz, rad, row = beads.xyz_m[order], beads.radius_m[order], beads.row[order]
+    start = np.zeros(C + 1, np.int64)
+    np.add.at(start, cell + 1, 1)
+    start = np.cumsum(start)
+    c_first, c_centre, c_reach = _boxes(cell, C, xyz, rad, row)
+    bd = dims // BLOCK
+    bijk = ijk[order] // BLOCK
+    block = (bijk[:, 0] * bd[1] + bijk[:, 1]) * bd[2] + bijk[:, 2]
+    b_first, b_centre, b_reach = _boxes(block, int(np.prod(bd)), xyz, rad, row)
+    return BeadGrid(origin_m=lo, cell_m=g, dims=dims, start=start, xyz_m=np.ascontiguousarray(xyz),
+                    radius_m=rad, row=row, layer=beads.layer[order], cell_first=c_first,
+                    cell_centre=c_centre, cell_reach=c_reach, block_first=b_first,
+                    block_centre=b_centre, block_reach=b_reach)

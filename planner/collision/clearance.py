@@ -18,7 +18,7 @@ from .kernel import SHAPE_KIND, part_clearance
 from .shapes import Primitive, lowest_offset, signed_distance
 
 AGAINST_PART, AGAINST_BED = 0, 1
-STATS = np.zeros((8, 4), np.int64)
+TOL_M = 10e-6       # distances to the part are within 0.01 mm of exact (kernel.part_clearance)
 
 
 @dataclass(frozen=True)
@@ -48,9 +48,20 @@ class Clearance:
         return f"{what} vs part, layer {int(self.layer[i])}"
 
 
+def _pieces(p: Primitive) -> list[Primitive]:
+    """A long cone, cylinder or capsule as slices no longer than its thinner radius (>= 1 mm):
+    each slice's own box is tight, so the walk visits less of the part around the nozzle. The
+    union is the shape; only depths inside it come out shallower (still < 0)."""
+    if p.shape not in ("cone", "cylinder", "capsule"):
+        return [p]
+    thin = float(min(p.size_m[:-1])) if p.shape == "cone" else float(p.size_m[0])
+    return p.pieces(max(thin, 1e-3))
+
+
 def _arrays(prims: tuple[Primitive, ...], names: list[str]):
     """Shapes as the kernel takes them, nearest the tip first (the best distance found on them
     bounds the search on the others)."""
+    prims = tuple(q for p in prims for q in _pieces(p))
     order = sorted(range(len(prims)), key=lambda k: _gap(prims[k]))
     kind = np.array([SHAPE_KIND[prims[k].shape] for k in order], np.int64)
     size = np.zeros((len(order), 3))
@@ -104,9 +115,10 @@ def clearance(xyz_m: np.ndarray, quat_wxyz: np.ndarray, up_to_row: np.ndarray,
                        np.minimum(best, cap_m), *_arrays(shapes.printing, shapes.names),
                        *_arrays(shapes.whole, shapes.names), grid.origin_m, grid.cell_m,
                        grid.dims, BLOCK, grid.start, grid.xyz_m, grid.radius_m, grid.row,
-                       grid.layer, grid.cell_first, grid.cell_centre, grid.cell_reach,
-                       grid.block_first, grid.block_centre, grid.block_reach,
-                       float(grid.radius_m.max()), lowered, shape_hit, layer_hit, STATS)
+                       grid.layer, grid.cell_first, grid.cell_centre, grid.cell_half,
+                       grid.cell_radius, grid.cell_reach, grid.block_first, grid.block_centre,
+                       grid.block_half, grid.block_radius, grid.block_reach,
+                       float(grid.radius_m.max()), TOL_M, lowered, shape_hit, layer_hit)
         r = np.flatnonzero(shape_hit >= 0)
         best[r], shape[r], against[r], layer[r] = lowered[r], shape_hit[r], AGAINST_PART, \
             layer_hit[r]

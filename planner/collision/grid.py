@@ -4,8 +4,10 @@ printed up to row r" is a prefix of every cell (exact in time, nothing printed l
 at); every cell and block keeps the earliest row of its balls (empty before that) and a sphere
 around its balls (a lower bound on the distance to any of them).
 
-The cell size follows the bead spacing (1 mm) and grows on very large parts so the dense cell
-arrays stay under MAX_CELLS.
+Cells are 3 x 3 mm across and 0.5 mm high (about two layers) in blocks of 2^3: flat cells
+let the nozzle's walk skip the layers under the one it lays on. On a 100k-point part this was
+the fastest of the sizes tried (1 mm cubes in blocks of 4^3 took 1.5 x as long). The cell grows
+on very large parts so the dense cell arrays stay under MAX_CELLS.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import numpy as np
 
 from .part import Beads
 
-BLOCK = 4                 # cells per block side
+BLOCK = 2                 # cells per block side
 MAX_CELLS = 4_000_000
 NEVER = np.iinfo(np.int64).max
 
@@ -23,7 +25,7 @@ NEVER = np.iinfo(np.int64).max
 @dataclass(frozen=True)
 class BeadGrid:
     origin_m: np.ndarray       # (3,) corner of cell (0, 0, 0)
-    cell_m: float
+    cell_m: np.ndarray         # (3,) cell size per axis
     dims: np.ndarray           # (3,) int64 cells per axis (a multiple of BLOCK)
     start: np.ndarray          # (C + 1,) int64: balls of cell c are [start[c], start[c + 1])
     xyz_m: np.ndarray          # (S, 3) ball centres in cell order, then row order
@@ -32,9 +34,13 @@ class BeadGrid:
     layer: np.ndarray          # (S,) int32
     cell_first: np.ndarray     # (C,) earliest row of the cell's balls (NEVER if none)
     cell_centre: np.ndarray    # (C, 3) centre of the box around the cell's ball centres
+    cell_half: np.ndarray      # (C, 3) half extents of that box
+    cell_radius: np.ndarray    # (C,) largest ball radius in the cell
     cell_reach: np.ndarray     # (C,) half diagonal of that box + largest ball radius in it
     block_first: np.ndarray    # (B,) the same per block
     block_centre: np.ndarray   # (B, 3)
+    block_half: np.ndarray     # (B, 3)
+    block_radius: np.ndarray   # (B,)
     block_reach: np.ndarray    # (B,)
 
     def __len__(self) -> int:
@@ -42,8 +48,8 @@ class BeadGrid:
 
 
 def _boxes(key: np.ndarray, n: int, xyz: np.ndarray, rad: np.ndarray, row: np.ndarray):
-    """Per group 0..n-1 (key sorted or not): earliest row, centre of the box around the members'
-    centres and its half diagonal plus the largest radius."""
+    """Per group 0..n-1 (key sorted or not): earliest row, centre and half extents of the box around
+    the members' centres, the largest radius, and the half diagonal plus that radius."""
     first = np.full(n, NEVER, np.int64)
     np.minimum.at(first, key, row)
     lo = np.full((n, 3), np.inf)
@@ -57,25 +63,25 @@ def _boxes(key: np.ndarray, n: int, xyz: np.ndarray, rad: np.ndarray, row: np.nd
     lo[empty] = 0.0
     hi[empty] = 0.0
     centre = (lo + hi) / 2
-    reach = np.linalg.norm(hi - lo, axis=1) / 2 + rmax
-    return first, centre, reach
+    half = (hi - lo) / 2
+    return first, centre, half, rmax, np.linalg.norm(half, axis=1) + rmax
 
 
-def build_grid(beads: Beads, cell_mm: float = 1.0) -> BeadGrid:
+def build_grid(beads: Beads, cell_mm: tuple = (3.0, 3.0, 0.5)) -> BeadGrid:
     """Bin the bead balls; cost O(S log S)."""
     S = len(beads)
+    g = np.broadcast_to(np.asarray(cell_mm, float), (3,)) * 1e-3
     if S == 0:
         z3 = np.zeros((0, 3))
-        return BeadGrid(np.zeros(3), cell_mm * 1e-3, np.zeros(3, np.int64),
+        return BeadGrid(np.zeros(3), g.copy(), np.zeros(3, np.int64),
                         np.zeros(1, np.int64), z3, np.zeros(0), np.zeros(0, np.int64),
-                        np.zeros(0, np.int32), np.zeros(0, np.int64), z3, np.zeros(0),
-                        np.zeros(0, np.int64), z3, np.zeros(0))
+                        np.zeros(0, np.int32), np.zeros(0, np.int64), z3, z3, np.zeros(0),
+                        np.zeros(0), np.zeros(0, np.int64), z3, z3, np.zeros(0), np.zeros(0))
     lo = beads.xyz_m.min(axis=0)
     hi = beads.xyz_m.max(axis=0)
     span = hi - lo
-    g = cell_mm * 1e-3
     while np.prod(np.ceil(span / g + 1) + BLOCK) > MAX_CELLS:
-        g *= 1.25
+        g = g * 1.25
     dims = ((np.floor(span / g).astype(np.int64) + 1 + BLOCK - 1) // BLOCK) * BLOCK
     ijk = np.minimum(np.floor((beads.xyz_m - lo) / g).astype(np.int64), dims - 1)
     cell = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
@@ -86,12 +92,13 @@ def build_grid(beads: Beads, cell_mm: float = 1.0) -> BeadGrid:
     start = np.zeros(C + 1, np.int64)
     np.add.at(start, cell + 1, 1)
     start = np.cumsum(start)
-    c_first, c_centre, c_reach = _boxes(cell, C, xyz, rad, row)
+    c_first, c_centre, c_half, c_rad, c_reach = _boxes(cell, C, xyz, rad, row)
     bd = dims // BLOCK
     bijk = ijk[order] // BLOCK
     block = (bijk[:, 0] * bd[1] + bijk[:, 1]) * bd[2] + bijk[:, 2]
-    b_first, b_centre, b_reach = _boxes(block, int(np.prod(bd)), xyz, rad, row)
+    b_first, b_centre, b_half, b_rad, b_reach = _boxes(block, int(np.prod(bd)), xyz, rad, row)
     return BeadGrid(origin_m=lo, cell_m=g, dims=dims, start=start, xyz_m=np.ascontiguousarray(xyz),
                     radius_m=rad, row=row, layer=beads.layer[order], cell_first=c_first,
-                    cell_centre=c_centre, cell_reach=c_reach, block_first=b_first,
-                    block_centre=b_centre, block_reach=b_reach)
+                    cell_centre=c_centre, cell_half=c_half, cell_radius=c_rad,
+                    cell_reach=c_reach, block_first=b_first, block_centre=b_centre,
+                    block_half=b_half, block_radius=b_rad, block_reach=b_reach)

@@ -18,7 +18,7 @@ from numba import njit
 SHAPE_KIND = {"box": 0, "cylinder": 1, "cone": 2, "sphere": 3, "capsule": 4}
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, error_model="numpy")
 def _sdf(kind, s0, s1, s2, x, y, z):
     """Signed distance of a point in the shape's own frame (see shapes.signed_distance)."""
     if kind == 0:
@@ -50,7 +50,7 @@ def _sdf(kind, s0, s1, s2, x, y, z):
     return math.sqrt(x * x + y * y + (z - zc) ** 2) - s0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _place(t, R, k, pos, rot, pw, Rw):
     """The shape of pose k in the world: x_world = pw + Rw x_shape."""
     for i in range(3):
@@ -59,7 +59,7 @@ def _place(t, R, k, pos, rot, pw, Rw):
             Rw[i, j] = R[k, i, 0] * rot[0, j] + R[k, i, 1] * rot[1, j] + R[k, i, 2] * rot[2, j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _sdf_world(kind, s0, s1, s2, pw, Rw, x, y, z):
     dx, dy, dz = x - pw[0], y - pw[1], z - pw[2]
     return _sdf(kind, s0, s1, s2, Rw[0, 0] * dx + Rw[1, 0] * dy + Rw[2, 0] * dz,
@@ -67,7 +67,29 @@ def _sdf_world(kind, s0, s1, s2, pw, Rw, x, y, z):
                 Rw[0, 2] * dx + Rw[1, 2] * dy + Rw[2, 2] * dz)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always", error_model="numpy")
+def _far(kind, s0, s1, s2, cz, hx, hy, hz, pw, Rw, centre, half, radius, reach, best):
+    """Whether every ball of a box of balls (centres within centre +- half, radii <= radius) is
+    at least `best` from the shape: first the shape's own box along each of its axes (the balls'
+    box seen along that axis), then the exact distance at the centre less the half diagonal."""
+    dx, dy, dz = centre[0] - pw[0], centre[1] - pw[1], centre[2] - pw[2]
+    lim = best + radius
+    lz = Rw[0, 2] * dx + Rw[1, 2] * dy + Rw[2, 2] * dz
+    ez = abs(Rw[0, 2]) * half[0] + abs(Rw[1, 2]) * half[1] + abs(Rw[2, 2]) * half[2]
+    if abs(lz - cz) - hz - ez >= lim:
+        return True
+    lx = Rw[0, 0] * dx + Rw[1, 0] * dy + Rw[2, 0] * dz
+    ex = abs(Rw[0, 0]) * half[0] + abs(Rw[1, 0]) * half[1] + abs(Rw[2, 0]) * half[2]
+    if abs(lx) - hx - ex >= lim:
+        return True
+    ly = Rw[0, 1] * dx + Rw[1, 1] * dy + Rw[2, 1] * dz
+    ey = abs(Rw[0, 1]) * half[0] + abs(Rw[1, 1]) * half[1] + abs(Rw[2, 1]) * half[2]
+    if abs(ly) - hy - ey >= lim:
+        return True
+    return _sdf(kind, s0, s1, s2, lx, ly, lz) - reach >= best
+
+
+@njit(cache=True, error_model="numpy")
 def _local_box(kind, s):
     """Centre z and half extents of the shape's own bounding box (x, y centred on 0)."""
     if kind == 0:
@@ -82,15 +104,19 @@ def _local_box(kind, s):
     return -s[1] / 2, s[0], s[0], s[1] / 2 + s[0]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def part_clearance(t, R, up_to_row, use_printing, best_in,
                    kind_p, size_p, pos_p, rot_p, name_p,
                    kind_w, size_w, pos_w, rot_w, name_w,
                    origin, g, dims, block, start, bxyz, brad, brow, blayer,
-                   cell_first, cell_centre, cell_reach, block_first, block_centre, block_reach,
-                   rho_max, best, shape_out, layer_out, stats):
+                   cell_first, cell_centre, cell_half, cell_radius, cell_reach,
+                   block_first, block_centre, block_half, block_radius, block_reach,
+                   rho_max, tol, best, shape_out, layer_out):
     """Lower best (K,) (initialised by the caller: the cap or the bed) to the distance to the part
-    where that is nearer; shape_out / layer_out say what. Shapes are taken in the order given."""
+    where that is nearer; shape_out / layer_out say what. Shapes are taken in the order given.
+    Whatever is less than `tol` nearer than the best so far is not looked at: the result is within
+    tol of the exact distance (many beads under the nozzle are all at nearly the same distance;
+    telling them apart costs time and changes nothing)."""
     K = t.shape[0]
     nx, ny, nz = dims[0], dims[1], dims[2]
     bnx, bny, bnz = nx // block, ny // block, nz // block
@@ -126,8 +152,8 @@ def part_clearance(t, R, up_to_row, use_printing, best_in,
             for i in range(3):
                 c = pw[i] + Rw[i, 2] * cz
                 h = abs(Rw[i, 0]) * hx + abs(Rw[i, 1]) * hy + abs(Rw[i, 2]) * hz + grow
-                a = int(math.floor((c - h - origin[i]) / g))
-                b = int(math.floor((c + h - origin[i]) / g))
+                a = int(math.floor((c - h - origin[i]) / g[i]))
+                b = int(math.floor((c + h - origin[i]) / g[i]))
                 n = dims[i]
                 a = max(a, 0)
                 b = min(b, n - 1)
@@ -143,14 +169,8 @@ def part_clearance(t, R, up_to_row, use_printing, best_in,
                         bb = (bi * bny + bj) * bnz + bk
                         if block_first[bb] > r:
                             continue
-                        stats[s, 0] += 1
-                        dx = block_centre[bb, 0] - pw[0]
-                        dy = block_centre[bb, 1] - pw[1]
-                        dz = block_centre[bb, 2] - pw[2]
-                        lx = Rw[0, 0] * dx + Rw[1, 0] * dy + Rw[2, 0] * dz
-                        ly = Rw[0, 1] * dx + Rw[1, 1] * dy + Rw[2, 1] * dz
-                        lz = Rw[0, 2] * dx + Rw[1, 2] * dy + Rw[2, 2] * dz
-                        if _sdf(kind[s], s0, s1, s2, lx, ly, lz) - block_reach[bb] >= b_best:
+                        if _far(kind[s], s0, s1, s2, cz, hx, hy, hz, pw, Rw, block_centre[bb],
+                                block_half[bb], block_radius[bb], block_reach[bb], b_best - tol):
                             continue
                         for ci in range(max(bi * block, lo_c[0]), min(bi * block + block, hi_c[0] + 1)):
                             for cj in range(max(bj * block, lo_c[1]),
@@ -161,17 +181,9 @@ def part_clearance(t, R, up_to_row, use_printing, best_in,
                                     c = base + ck
                                     if cell_first[c] > r:
                                         continue
-                                    stats[s, 1] += 1
-                                    dx = cell_centre[c, 0] - pw[0]
-                                    dy = cell_centre[c, 1] - pw[1]
-                                    dz = cell_centre[c, 2] - pw[2]
-                                    lx = Rw[0, 0] * dx + Rw[1, 0] * dy + Rw[2, 0] * dz
-                                    ly = Rw[0, 1] * dx + Rw[1, 1] * dy + Rw[2, 1] * dz
-                                    lz = Rw[0, 2] * dx + Rw[1, 2] * dy + Rw[2, 2] * dz
-                                    lb = max(abs(lx) - hx, max(abs(ly) - hy, abs(lz - cz) - hz))
-                                    if lb - cell_reach[c] >= b_best or \
-                                            _sdf(kind[s], s0, s1, s2, lx, ly, lz) - \
-                                            cell_reach[c] >= b_best:
+                                    if _far(kind[s], s0, s1, s2, cz, hx, hy, hz, pw, Rw,
+                                            cell_centre[c], cell_half[c], cell_radius[c],
+                                            cell_reach[c], b_best - tol):
                                         continue
                                     for q in range(start[c], start[c + 1]):
                                         if brow[q] > r:
@@ -179,16 +191,19 @@ def part_clearance(t, R, up_to_row, use_printing, best_in,
                                         dx = bxyz[q, 0] - pw[0]
                                         dy = bxyz[q, 1] - pw[1]
                                         dz = bxyz[q, 2] - pw[2]
-                                        lx = Rw[0, 0] * dx + Rw[1, 0] * dy + Rw[2, 0] * dz
-                                        ly = Rw[0, 1] * dx + Rw[1, 1] * dy + Rw[2, 1] * dz
+                                        # the shape's own box bounds its distance from below;
+                                        # along the shape's axis first (under the nozzle)
+                                        lim = b_best - tol + brad[q]
                                         lz = Rw[0, 2] * dx + Rw[1, 2] * dy + Rw[2, 2] * dz
-                                        # the shape's own box bounds its distance from below
-                                        lb = max(abs(lx) - hx, max(abs(ly) - hy,
-                                                                   abs(lz - cz) - hz))
-                                        if lb - brad[q] >= b_best:
+                                        if abs(lz - cz) - hz >= lim:
+                                            continue
+                                        lx = Rw[0, 0] * dx + Rw[1, 0] * dy + Rw[2, 0] * dz
+                                        if abs(lx) - hx >= lim:
+                                            continue
+                                        ly = Rw[0, 1] * dx + Rw[1, 1] * dy + Rw[2, 1] * dz
+                                        if abs(ly) - hy >= lim:
                                             continue
                                         d = _sdf(kind[s], s0, s1, s2, lx, ly, lz) - brad[q]
-                                        stats[s, 2] += 1
                                         if d < b_best:
                                             b_best = d
                                             hit_q, hit_s = q, s

@@ -80,6 +80,12 @@ class PrintedPart:
     same print (reduced, timed, with travels) are checked against the same part."""
     grid: BeadGrid
     source_row: np.ndarray
+    # after avoidance: the clearance of every row of the stage's output, its poses and which
+    # rows were printing; a later trajectory's row with the same pose has the same clearance
+    known: Clearance | None = None
+    xyz_m: np.ndarray | None = None
+    quat_wxyz: np.ndarray | None = None
+    printing: np.ndarray | None = None
 
     def rows_of(self, traj: Trajectory) -> np.ndarray | None:
         """For each row of traj, the last row of the part's trajectory printed by then (travel
@@ -314,6 +320,8 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
                        "reason": "collision", "clearance_mm": float(after.distance_m[i] * 1e3),
                        "what": after.describe(int(i), names)}
                       for i in unresolved_rows[:10_000]]
+    part = replace(part, known=after, xyz_m=out.xyz_m, quat_wxyz=out.quat_wxyz,
+                   printing=printing)
     return out, rep, after, part
 
 
@@ -325,11 +333,30 @@ def final_clearance(traj: Trajectory, cell, opts: CollisionOptions,
         return None
     shapes = tool_shapes(cell, opts)
     up_to = part.rows_of(traj) if part is not None else None
+    printing = printing_rows(traj)
     if up_to is None:
         part = printed_part(traj, opts)
         up_to = np.arange(len(traj))
-    return clearance(traj.xyz_m, traj.quat_wxyz, up_to, printing_rows(traj),
-                     shapes, part.grid, opts.cap * 1e-3)
+    if part.known is None:
+        return clearance(traj.xyz_m, traj.quat_wxyz, up_to, printing, shapes, part.grid,
+                         opts.cap * 1e-3)
+    # rows the orientation stage gave unchanged (same pose, same part, same tool slice) keep
+    # their clearance; the rest (travels, approach moves) are measured
+    src = np.asarray(traj.source_row)
+    k = np.clip(up_to, 0, None)
+    same = (src >= 0) & (up_to >= 0)
+    same &= np.all(traj.xyz_m == part.xyz_m[k], axis=1)
+    same &= np.all(traj.quat_wxyz == part.quat_wxyz[k], axis=1)
+    same &= printing == part.printing[k]
+    fields = ("distance_m", "shape", "against", "layer")
+    out = Clearance(*(getattr(part.known, f)[k].copy() for f in fields))
+    new = np.flatnonzero(~same)
+    if new.size:
+        c = clearance(traj.xyz_m[new], traj.quat_wxyz[new], up_to[new], printing[new], shapes,
+                      part.grid, opts.cap * 1e-3)
+        for f in fields:
+            getattr(out, f)[new] = getattr(c, f)
+    return out
 
 
 def summarise(rep: CollisionReport, traj: Trajectory, c: Clearance | None) -> None:

@@ -29,9 +29,13 @@ OUT_DIR = Path(__file__).resolve().parent / "robots"
 ACC_RAMP_S = 0.5
 
 # name: title, OPW (a1, a2, b, c1, c2, c3, c4) m, limits (lo, hi) deg, max speed deg/s, source note
+# links: collision capsule radii (m) of the upper arm, the forearm (with the elbow) and the wrist,
+# along the skeleton (planner/collision/robot.py); rough figures from the proportions of the
+# datasheet drawings (not measured), generous rather than tight.
 ROBOTS = {
     "irb4600_60_205": dict(
         title="ABB IRB 4600-60/2.05",
+        links=(0.13, 0.1, 0.08),
         opw=(0.175, -0.175, 0.0, 0.495, 0.900, 0.960, 0.135),
         limits=((-180, 180), (-90, 150), (-180, 75), (-400, 400), (-125, 120), (-400, 400)),
         speed=(175, 175, 175, 250, 250, 360),
@@ -39,6 +43,7 @@ ROBOTS = {
     ),
     "irb6700_200_260": dict(
         title="ABB IRB 6700-200/2.60",
+        links=(0.18, 0.14, 0.1),
         opw=(0.320, -0.200, 0.0, 0.780, 1.125, 1.1425, 0.200),
         # REFERENCE.md gives only the speeds; the axis ranges are the public datasheet figures
         # as remembered (not checked against a copy of the datasheet here).
@@ -48,6 +53,7 @@ ROBOTS = {
     ),
     "irb2600_12_185": dict(
         title="ABB IRB 2600-12/1.85",
+        links=(0.11, 0.09, 0.07),
         opw=(0.150, -0.115, 0.0, 0.445, 0.900, 0.795, 0.085),
         # not in REFERENCE.md: public datasheet figures (from memory)
         limits=((-180, 180), (-95, 155), (-180, 75), (-400, 400), (-120, 120), (-400, 400)),
@@ -56,6 +62,7 @@ ROBOTS = {
     ),
     "irb1200_5_90": dict(
         title="ABB IRB 1200-5/0.9",
+        links=(0.06, 0.05, 0.04),
         opw=(0.0, -0.042, 0.0, 0.3991, 0.448, 0.451, 0.082),
         # not in REFERENCE.md except axis 3 reaching -200 deg: public datasheet figures
         # (from memory)
@@ -105,6 +112,7 @@ def urdf_text(name: str, spec: dict) -> str:
         f'c1="{_num(c1)}" c2="{_num(c2)}" c3="{_num(c3)}" c4="{_num(c4)}" '
         f'offsets_deg="{_vec(OFFSETS_DEG)}" signs="{_vec(SIGNS)}" '
         f'acc_deg_s2="{_vec(acc)}"/>',
+        f'  <nps_links radius_m="{_vec(spec["links"])}"/>',
         '  <link name="base_link"/>',
     ]
     for i, ((xyz, axis), (lo, hi), v) in enumerate(zip(joints, spec["limits"], spec["speed"]),

@@ -411,11 +411,11 @@ def _add_plan(sub) -> None:
     k.add_argument("--clearance", type=float, default=1.0, metavar="MM",
                    help="smallest distance kept between the tool and the printed part or the bed "
                         "(0: checked, contact allowed)")
-    k.add_argument("--collision", dest="collision", action="store_true", default=False,
+    k.add_argument("--collision", dest="collision", action="store_true", default=True,
                    help="check the tool against the printed part and the bed and avoid contact "
-                        "(slow: about 1 ms per point, more where it must avoid)")
+                        "(the default)")
     k.add_argument("--no-collision", dest="collision", action="store_false",
-                   help="no collision checks (the default for now; the report says so)")
+                   help="no collision checks (the report says so)")
     r = p.add_argument_group("output")
     r.add_argument("--max-lines", type=int, default=20000,
                    help="RAPID lines per module before the program is split (default 20000)")

@@ -52,6 +52,7 @@ class Robot:
     vel_rad_s: np.ndarray    # (6,)
     acc_rad_s2: np.ndarray   # (6,)
     urdf: str                # path of the URDF the model was read from
+    link_radius_m: tuple = ()   # collision capsules: upper arm, forearm, wrist (<nps_links>)
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -84,7 +85,7 @@ class Robot:
 
 
 _FIELDS = ("name", "title", "a1", "a2", "b", "c1", "c2", "c3", "c4", "offsets", "signs",
-           "lower_rad", "upper_rad", "vel_rad_s", "acc_rad_s2", "urdf")
+           "lower_rad", "upper_rad", "vel_rad_s", "acc_rad_s2", "urdf", "link_radius_m")
 
 
 def _key(name: str) -> str:
@@ -139,13 +140,22 @@ def robot_from_urdf(path: str) -> Robot:
         acc = np.radians([float(v) for v in opw.get("acc_deg_s2").split()])
     except (KeyError, AttributeError, TypeError, ValueError) as e:
         raise InputError(f"incomplete robot model: {e!r}", path) from None
+    links = root.find("nps_links")
+    try:
+        radii = tuple(float(v) for v in links.get("radius_m").split()) if links is not None \
+            else ()
+    except (AttributeError, ValueError) as e:
+        raise InputError(f"robot model: bad <nps_links radius_m>: {e!r}", path) from None
+    if radii and (len(radii) != 3 or min(radii) <= 0):
+        raise InputError("robot model: <nps_links radius_m> needs 3 positive radii "
+                         "(upper arm, forearm, wrist)", path)
     if not (offsets.shape == signs.shape == acc.shape == (6,)):
         raise InputError("robot model: offsets_deg, signs and acc_deg_s2 need 6 values each", path)
     for a in (offsets, signs, lower, upper, vel, acc):
         a.setflags(write=False)
     return Robot(name=root.get("name"), title=opw.get("title", root.get("name")), **par,
                  offsets=offsets, signs=signs, lower_rad=lower, upper_rad=upper, vel_rad_s=vel,
-                 acc_rad_s2=acc, urdf=path)
+                 acc_rad_s2=acc, urdf=path, link_radius_m=radii)
 
 
 # ---- small helpers -----------------------------------------------------------------------------

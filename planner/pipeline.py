@@ -338,10 +338,13 @@ def _untimed(traj: Trajectory) -> Trajectory:
 
 
 def _final_clearance(traj, cell, opts, crep, part, clear=None):
-    from .collision import final_clearance, summarise
+    from .collision import final_clearance, summarise, tool_shapes
+    from .collision.robot import link_clearance
     if clear is None or len(clear.distance_m) != len(traj):
         clear = final_clearance(traj, cell, opts.collision, part)
-    summarise(crep, traj, clear)
+    if clear is not None:
+        summarise(crep, traj, clear, tool_shapes(cell, opts.collision).names,
+                  link_clearance(cell, traj.q_rad))
     return clear
 
 

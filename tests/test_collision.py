@@ -204,3 +204,55 @@ def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
     assert rep["metrics"]["collision"]["enabled"] is False
     assert "not checked" in (out / "flat_report.html").read_text()
     assert not (out / "flat_clearance.csv").exists()
+
+
+def test_robot_link_capsules_to_the_bed_match_dense_samples():
+    """The link clearance (golden-section minimum along each capsule axis) against the slab
+    distance of 4,001 points along every link, over random joint positions: within 1 um; some
+    positions put a link through the table (negative), and the report carries the minimum."""
+    from planner.collision.robot import LINKS, link_clearance
+    from planner.kinematics import inv_pose, joint_frames
+    cell = load_cell()
+    assert len(cell.robot.link_radius_m) == 3
+    rng = np.random.default_rng(3)
+    q = rng.uniform(cell.robot.lower_rad, cell.robot.upper_rad, (400, 6))
+    got = link_clearance(cell, q).distance_m
+    F = joint_frames(cell.robot, q)
+    T = inv_pose(cell.wobj)
+    p = F[:, :, :3, 3] @ T[:3, :3].T + T[:3, 3]
+    half = np.array(cell.area_mm) * 0.5e-3
+    want = np.full(len(q), np.inf)
+    t = np.linspace(0.0, 1.0, 4001)[None, :, None]
+    for _, i, j, k in LINKS:
+        pts = p[:, i, None] + t * (p[:, j, None] - p[:, i, None])
+        dx = np.maximum(np.abs(pts[..., 0]) - half[0], 0.0)
+        dy = np.maximum(np.abs(pts[..., 1]) - half[1], 0.0)
+        up = np.maximum(pts[..., 2], 0.0)
+        want = np.minimum(want, np.sqrt(dx * dx + dy * dy + up * up).min(axis=1)
+                          - cell.robot.link_radius_m[k])
+    assert np.abs(got - want).max() < 1e-6
+    assert (want < 0).sum() >= 10 and (want > 0.1).sum() >= 100
+
+
+def test_short_hops_at_print_height_count_as_printing():
+    """A travel of 0.4 mm to the next line at print height keeps the tip slice excluded (the
+    nozzle may brush the bead it just laid, as on any printer that does not lift for a hop); a
+    travel 10 mm long does not."""
+    from planner.trajectory import Trajectory
+    x = np.r_[np.arange(0, 5.0, 1.0), [4.0, 4.0], np.arange(4.0, -1, -1.0),
+              np.arange(0.5, 10.0, 0.5)] * 1e-3
+    y = np.r_[np.zeros(5), [0.2e-3, 0.4e-3], np.full(5, 0.4e-3), np.full(19, 5e-3)]
+    n = len(x)
+    extrude = np.r_[np.ones(5, bool), [False, False], np.ones(5, bool), np.zeros(19, bool)]
+    extrude[0] = False
+    z = np.zeros(n)
+    traj = Trajectory(xyz_m=np.c_[x, y, z], quat_wxyz=np.tile([0.0, 1.0, 0.0, 0.0], (n, 1)),
+                      normal=np.tile([0.0, 0.0, 1.0], (n, 1)), tilt_deg=np.zeros(n),
+                      q_rad=np.zeros((n, 6)), extrude=extrude, layer=np.zeros(n, np.int32),
+                      run=np.zeros(n, np.int32), feed_m_s=np.full(n, 0.02),
+                      e_per_m=np.where(extrude, 30.0, 0.0), source_row=np.arange(n),
+                      branch=np.zeros(n, np.int32), unreachable=np.zeros(n, np.int8))
+    p = printing_rows(traj, 1.5)
+    assert p[5] and p[6]                      # the 0.4 mm hop between the two lines
+    assert not p[-10:].any()                  # far along the 10 mm travel
+    assert not printing_rows(traj, 0.0)[5]

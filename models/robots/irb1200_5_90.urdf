@@ -3,6 +3,7 @@
 <!-- limits and speeds: public datasheet figures (from memory); axis 3 -200 deg: REFERENCE.md section 3; accelerations: speed / 0.5 s (ABB publishes none). -->
 <robot name="irb1200_5_90">
   <nps_opw title="ABB IRB 1200-5/0.9" a1="0" a2="-0.042" b="0" c1="0.3991" c2="0.448" c3="0.451" c4="0.082" offsets_deg="0 0 -90 0 0 0" signs="1 1 1 1 1 1" acc_deg_s2="576 480 594 800 810 1200"/>
+  <nps_links radius_m="0.06 0.05 0.04"/>
   <link name="base_link"/>
   <link name="link_1"/>
   <joint name="joint_1" type="revolute">

@@ -3,6 +3,7 @@
 <!-- limits and speeds: public datasheet figures (from memory); accelerations: speed / 0.5 s (ABB publishes none). -->
 <robot name="irb2600_12_185">
   <nps_opw title="ABB IRB 2600-12/1.85" a1="0.15" a2="-0.115" b="0" c1="0.445" c2="0.9" c3="0.795" c4="0.085" offsets_deg="0 0 -90 0 0 0" signs="1 1 1 1 1 1" acc_deg_s2="350 350 350 720 720 920"/>
+  <nps_links radius_m="0.11 0.09 0.07"/>
   <link name="base_link"/>
   <link name="link_1"/>
   <joint name="joint_1" type="revolute">

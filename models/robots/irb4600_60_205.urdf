@@ -3,6 +3,7 @@
 <!-- limits and speeds: REFERENCE.md section 3 (datasheet); accelerations: speed / 0.5 s (ABB publishes none). -->
 <robot name="irb4600_60_205">
   <nps_opw title="ABB IRB 4600-60/2.05" a1="0.175" a2="-0.175" b="0" c1="0.495" c2="0.9" c3="0.96" c4="0.135" offsets_deg="0 0 -90 0 0 0" signs="1 1 1 1 1 1" acc_deg_s2="350 350 350 500 500 720"/>
+  <nps_links radius_m="0.13 0.1 0.08"/>
   <link name="base_link"/>
   <link name="link_1"/>
   <joint name="joint_1" type="revolute">

@@ -3,6 +3,7 @@
 <!-- speeds: REFERENCE.md section 3; limits: public datasheet figures (from memory); accelerations: speed / 0.5 s (ABB publishes none). -->
 <robot name="irb6700_200_260">
   <nps_opw title="ABB IRB 6700-200/2.60" a1="0.32" a2="-0.2" b="0" c1="0.78" c2="1.125" c3="1.1425" c4="0.2" offsets_deg="0 0 -90 0 0 0" signs="1 1 1 1 1 1" acc_deg_s2="220 220 220 380 300 420"/>
+  <nps_links radius_m="0.18 0.14 0.1"/>
   <link name="base_link"/>
   <link name="link_1"/>
   <joint name="joint_1" type="revolute">

@@ -1,8 +1,9 @@
-"""The printed part as a time-stamped grid: bead balls binned into cubic cells, and cells into
+"""The printed part as a time-stamped grid: bead balls binned into box cells, and cells into
 blocks of BLOCK^3 cells. Inside a cell the balls are sorted by the row that lays them, so "what is
 printed up to row r" is a prefix of every cell (exact in time, nothing printed later is looked
-at); every cell and block keeps the earliest row of its balls (empty before that) and a sphere
-around its balls (a lower bound on the distance to any of them).
+at); every cell and block keeps the earliest row of its balls (empty before that) and the box
+around its balls' centres with their largest radius (lower bounds on the distance to any of
+them).
 
 Cells are 3 x 3 mm across and 0.5 mm high (about two layers) in blocks of 2^3: flat cells
 let the nozzle's walk skip the layers under the one it lays on. On a 100k-point part this was

@@ -22,9 +22,9 @@ from .shapes import without_tip
 
 @dataclass(frozen=True)
 class CollisionOptions:
-    # off by default until the check is fast enough for big files (README "Collision-aware
-    # printing": about 1 ms per point, 30 ms with avoidance); `nps plan --collision` turns it on
-    enabled: bool = False
+    # on by default (README "Collision-aware printing": about 6 us per point on a 100k-point
+    # part); `nps plan --no-collision` turns it off
+    enabled: bool = True
     clearance_mm: float = 1.0           # smallest allowed distance tool to part / bed (0: contact ok)
     tip_exclude_mm: float = 1.5         # the nozzle within this of the tip may touch its bead
     cap_mm: float | None = None         # distances to the part above this are reported as this
@@ -35,6 +35,9 @@ class CollisionOptions:
     leans: tuple = (0.15, 0.3, 0.45, 0.6, 0.8, 1.0)   # fractions of the way to vertical, then
                                                       # to the normal (each with a few spins)
     lean_spins_deg: tuple = (0, 45, -45, 90, -90)
+    budget_passes: float = 8.0          # candidate poses tried <= this x rows + 50,000
+    aim_tilts_deg: tuple = (20, 25, 30, 35, 40)     # axes tried anywhere in the cone, last
+    aim_azimuths_deg: tuple = (0, 30, -30, 60, -60, 90, -90, 120, -120, 180)
 
     @property
     def cap(self) -> float:
@@ -65,6 +68,8 @@ class CollisionReport:
     under_before_mm: dict = field(default_factory=dict)   # min clearance before avoidance
     unresolved: list = field(default_factory=list)        # unreachable-style dicts
     travel_lift_mm: float | None = None
+    robot_bed_min_mm: float | None = None  # robot link capsules to the bed (final trajectory)
+    robot_rows_under: int = 0
     per_layer_min_mm: list = field(default_factory=list)
     stage_s: dict = field(default_factory=dict)
 
@@ -112,11 +117,23 @@ def tool_shapes(cell, opts: CollisionOptions) -> ToolShapes:
     return ToolShapes(whole=prims, printing=without_tip(prims, opts.tip_exclude_mm * 1e-3))
 
 
-def printing_rows(traj: Trajectory) -> np.ndarray:
-    """Rows where the nozzle lays or is about to lay a bead: the tip slice may touch the bead."""
+def printing_rows(traj: Trajectory, near_mm: float = 1.5) -> np.ndarray:
+    """Rows where the nozzle lays or is about to lay a bead, and travel rows within near_mm of
+    path from such a row (a short hop to the next line at print height): the tip slice may
+    touch the beads there, as on every printer that does not lift for a hop."""
     p = traj.extrude.copy()
     p[:-1] |= traj.extrude[1:]
-    return p
+    if len(p) == 0 or near_mm <= 0 or not p.any():
+        return p
+    step = np.zeros(len(p))
+    step[1:] = np.linalg.norm(np.diff(traj.xyz_m, axis=0), axis=1) * 1e3
+    s = np.cumsum(step)
+    idx = np.arange(len(p))
+    prev = np.maximum.accumulate(np.where(p, idx, -1))
+    nxt = np.minimum.accumulate(np.where(p, idx, len(p))[::-1])[::-1]
+    gap_prev = np.where(prev >= 0, s - s[np.maximum(prev, 0)], np.inf)
+    gap_next = np.where(nxt < len(p), s[np.minimum(nxt, len(p) - 1)] - s, np.inf)
+    return p | (np.minimum(gap_prev, gap_next) <= near_mm)
 
 
 def _groups(traj: Trajectory) -> np.ndarray:
@@ -213,7 +230,7 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
     part = printed_part(traj, opts)
     grid = part.grid
     rows_all = np.arange(len(traj))
-    printing = printing_rows(traj)
+    printing = printing_rows(traj, opts.tip_exclude_mm)
     cap, limit = opts.cap * 1e-3, opts.clearance_mm * 1e-3
 
     def measure(rows, xyz, quat):
@@ -232,7 +249,6 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
     quat = traj.quat_wxyz.copy()
     moved_spin = np.zeros(len(traj), bool)
     moved_lean = np.zeros(len(traj), bool)
-    unresolved_rows = []
     group = _groups(traj)
     s_mm = _path_mm(traj, group)
     vertical = np.array([0.0, 0.0, -1.0])
@@ -249,47 +265,29 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
     candidates = [("spin", 0.0, np.radians(a)) for a in opts.spins_deg]
     candidates += [(kind, f, np.radians(a)) for kind in ("vertical", "normal") for f in opts.leans
                    for a in opts.lean_spins_deg]
-    pending = []
-    for seg in _window(bad, group, s_mm, opts.ramp_mm):
-        rows, w = _weights(seg, group, s_mm, opts.ramp_mm)
-        pending.append((seg, rows, w))
-    for kind, amount, spin in candidates:
-        if not pending:
+    # then the axis aimed anywhere in the cone: a tilt from vertical at an azimuth from the
+    # local uphill direction, with spins. Where leaning in the plane of the normal cannot clear
+    # bed and part at once, a sideways lean often can (the dome meeting the bed: the heater
+    # block above the bed and the nozzle cone off the bead just laid uphill)
+    candidates += [(("aim", np.radians(az)), np.radians(tilt), np.radians(a))
+                   for tilt in opts.aim_tilts_deg if tilt <= max_tilt_deg
+                   for az in opts.aim_azimuths_deg for a in opts.lean_spins_deg]
+    # rounds of shorter fades for what is left: neighbouring rows may need different changes.
+    # The candidate poses tried (IK + clearance each) are bounded by a budget in rows, so a part
+    # where nothing clears costs a few passes, not hundreds
+    budget = [opts.budget_passes * len(traj) + 50_000]
+    for ramp in (opts.ramp_mm, opts.ramp_mm / 2, opts.ramp_mm / 4):
+        pending = [(seg, *_weights(seg, group, s_mm, ramp))
+                   for seg in _window(bad, group, s_mm, ramp)]
+        pending = _avoid_round(pending, candidates, traj, R, q, quat, d, ideal, limit,
+                               max_tilt_deg, ik, joint_ok, cell, measure, moved_spin, moved_lean,
+                               budget)
+        bad = np.array(sorted(int(x) for seg, rows, _ in pending
+                              for x in rows[(rows >= seg[0]) & (rows <= seg[1])]
+                              if d[x] < limit - 1e-12), np.int64)
+        if not bad.size:
             break
-        rows = np.concatenate([p[1] for p in pending])
-        w = np.concatenate([p[2] for p in pending])
-        sid = np.repeat(np.arange(len(pending)), [len(p[1]) for p in pending])
-        core = np.concatenate([(p[1] >= p[0][0]) & (p[1] <= p[0][1]) for p in pending])
-        Rr = R[rows]
-        Rn = Rr @ _rotate_about(np.broadcast_to([0.0, 0.0, 1.0], (len(rows), 3)), spin * w)
-        if kind != "spin":
-            target = np.broadcast_to(vertical, (len(rows), 3)) if kind == "vertical" \
-                else ideal[rows]
-            Rn = _toward(Rn, target, amount * w)
-        qn_quat = matrix_to_quat(Rn)
-        qn = ik(traj.xyz_m[rows], qn_quat, q[rows])
-        ok = np.isfinite(qn).all(axis=1) & (_tilt_deg(Rn) <= max_tilt_deg + 1e-6)
-        ok[ok] &= joint_ok(qn[ok])
-        ok[ok] &= branch_of(cell.robot, qn[ok]) == traj.branch[rows[ok]]
-        # joints stay continuous along the run (no wrap-around between neighbours)
-        step = np.zeros(len(rows))
-        same = np.zeros(len(rows), bool)
-        same[1:] = sid[1:] == sid[:-1]
-        step[1:] = np.degrees(np.nan_to_num(np.abs(np.diff(qn, axis=0)), nan=1e9)).max(axis=1)
-        ok &= ~(same & (step > 20.0))
-        c = measure(rows, traj.xyz_m[rows], qn_quat).distance_m
-        ok &= c >= np.minimum(limit, d[rows]) - 1e-12
-        ok &= ~core | (c >= limit - 1e-12)
-        seg_ok = np.ones(len(pending), bool)
-        np.logical_and.at(seg_ok, sid, ok)
-        take = seg_ok[sid]
-        r = rows[take]
-        R[r], quat[r], q[r], d[r] = Rn[take], qn_quat[take], qn[take], c[take]
-        (moved_spin if kind == "spin" else moved_lean)[r[w[take] > 0]] = True
-        pending = [p for p, good in zip(pending, seg_ok) if not good]
-    for seg, rows, _ in pending:
-        core = rows[(rows >= seg[0]) & (rows <= seg[1])]
-        unresolved_rows.extend(int(x) for x in core[d[core] < limit - 1e-12])
+    unresolved_rows = [int(x) for x in bad]
     rep.stage_s["avoid"] = time.perf_counter() - t
     code = traj.unreachable.copy()
     if unresolved_rows:
@@ -333,7 +331,7 @@ def final_clearance(traj: Trajectory, cell, opts: CollisionOptions,
         return None
     shapes = tool_shapes(cell, opts)
     up_to = part.rows_of(traj) if part is not None else None
-    printing = printing_rows(traj)
+    printing = printing_rows(traj, opts.tip_exclude_mm)
     if up_to is None:
         part = printed_part(traj, opts)
         up_to = np.arange(len(traj))
@@ -359,8 +357,11 @@ def final_clearance(traj: Trajectory, cell, opts: CollisionOptions,
     return out
 
 
-def summarise(rep: CollisionReport, traj: Trajectory, c: Clearance | None) -> None:
-    """Fill the report's figures over the final trajectory's clearance."""
+def summarise(rep: CollisionReport, traj: Trajectory, c: Clearance | None, names: list[str],
+              links=None) -> None:
+    """Fill the report's figures over the final trajectory's clearance (tool to part and bed;
+    `links`: robot links to bed). Rows under the limit not listed yet (a travel the lift did not
+    clear, an approach move, a robot link) are listed as collisions: the plan is infeasible."""
     if c is None:
         return
     d = c.distance_m * 1e3
@@ -368,10 +369,82 @@ def summarise(rep: CollisionReport, traj: Trajectory, c: Clearance | None) -> No
     if len(d):
         rep.min_clearance_mm = float(d.min())
         rep.p1_clearance_mm = float(np.percentile(d, 1))
-    rep.rows_under_clearance = int((d < rep.clearance_mm - 1e-9).sum())
+    under = d < rep.clearance_mm - 1e-9
+    rep.rows_under_clearance = int(under.sum())
+    listed = {u["index"] for u in rep.unresolved}
+
+    def add(rows, dist_mm, what):
+        for i in rows:
+            if int(i) not in listed and len(rep.unresolved) < 10_000:
+                listed.add(int(i))
+                rep.unresolved.append({"index": int(i), "layer": int(traj.layer[i]),
+                                       "xyz_mm": [float(v) for v in traj.xyz_m[i] * 1e3],
+                                       "reason": "collision",
+                                       "clearance_mm": float(dist_mm[i]), "what": what(int(i))})
+    add(np.flatnonzero(under), d, lambda i: c.describe(i, names))
+    if links is not None:
+        dl = links.distance_m * 1e3
+        rep.robot_bed_min_mm = float(dl.min()) if len(dl) else None
+        rep.robot_rows_under = int((dl < rep.clearance_mm - 1e-9).sum())
+        add(np.flatnonzero(dl < rep.clearance_mm - 1e-9), dl, links.describe)
     layers = traj.layer
     if len(d) and (layers >= 0).any():
         L = int(layers.max()) + 1
         m = np.full(L, np.inf)
         np.minimum.at(m, layers[layers >= 0], d[layers >= 0])
         rep.per_layer_min_mm = [None if not np.isfinite(v) else round(float(v), 3) for v in m]
+
+
+def _avoid_round(pending, candidates, traj, R, q, quat, d, ideal, limit, max_tilt_deg, ik,
+                 joint_ok, cell, measure, moved_spin, moved_lean, budget):
+    """Try the candidates in order on every pending segment (seg, rows, fade weights); a segment
+    takes the first candidate that clears its core and leaves no row of its fade worse than it
+    was (under the limit), within the cone, on the run's IK branch and joint margins. Updates
+    R, q, quat, d and the moved flags in place; returns the segments left."""
+    vertical = np.array([0.0, 0.0, -1.0])
+    for kind, amount, spin in candidates:
+        if not pending or budget[0] <= 0:
+            break
+        rows = np.concatenate([p[1] for p in pending])
+        budget[0] -= len(rows)
+        w = np.concatenate([p[2] for p in pending])
+        sid = np.repeat(np.arange(len(pending)), [len(p[1]) for p in pending])
+        core = np.concatenate([(p[1] >= p[0][0]) & (p[1] <= p[0][1]) for p in pending])
+        Rr = R[rows]
+        Rn = Rr @ _rotate_about(np.broadcast_to([0.0, 0.0, 1.0], (len(rows), 3)), spin * w)
+        if isinstance(kind, tuple):
+            # azimuth from the local uphill (the horizontal part of -n), so the aim follows the
+            # part along the run
+            u = -traj.normal[rows] * [1.0, 1.0, 0.0]
+            flat = np.linalg.norm(u, axis=1) < 1e-6
+            u[flat] = [1.0, 0.0, 0.0]
+            u /= np.linalg.norm(u, axis=1, keepdims=True)
+            h = np.cos(kind[1]) * u + np.sin(kind[1]) * np.cross([0.0, 0.0, 1.0], u)
+            target = np.sin(amount) * h + [0.0, 0.0, -np.cos(amount)]
+            Rn = _toward(Rn, target, w)
+        elif kind != "spin":
+            target = np.broadcast_to(vertical, (len(rows), 3)) if kind == "vertical" \
+                else ideal[rows]
+            Rn = _toward(Rn, target, amount * w)
+        qn_quat = matrix_to_quat(Rn)
+        qn = ik(traj.xyz_m[rows], qn_quat, q[rows])
+        ok = np.isfinite(qn).all(axis=1) & (_tilt_deg(Rn) <= max_tilt_deg + 1e-6)
+        ok[ok] &= joint_ok(qn[ok])
+        ok[ok] &= branch_of(cell.robot, qn[ok]) == traj.branch[rows[ok]]
+        # joints stay continuous along the run (no wrap-around between neighbours)
+        step = np.zeros(len(rows))
+        same = np.zeros(len(rows), bool)
+        same[1:] = sid[1:] == sid[:-1]
+        step[1:] = np.degrees(np.nan_to_num(np.abs(np.diff(qn, axis=0)), nan=1e9)).max(axis=1)
+        ok &= ~(same & (step > 20.0))
+        c = measure(rows, traj.xyz_m[rows], qn_quat).distance_m
+        ok &= c >= np.minimum(limit, d[rows]) - 1e-12
+        ok &= ~core | (c >= limit - 1e-12)
+        seg_ok = np.ones(len(pending), bool)
+        np.logical_and.at(seg_ok, sid, ok)
+        take = seg_ok[sid]
+        r = rows[take]
+        R[r], quat[r], q[r], d[r] = Rn[take], qn_quat[take], qn[take], c[take]
+        (moved_spin if kind == "spin" else moved_lean)[r[w[take] > 0]] = True
+        pending = [p for p, good in zip(pending, seg_ok) if not good]
+    return pending

@@ -49,20 +49,19 @@ class BeadGrid:
 
 
 def _boxes(key: np.ndarray, n: int, xyz: np.ndarray, rad: np.ndarray, row: np.ndarray):
-    """Per group 0..n-1 (key sorted or not): earliest row, centre and half extents of the box around
+    """Per group 0..n-1 (key sorted): earliest row, centre and half extents of the box around
     the members' centres, the largest radius, and the half diagonal plus that radius."""
     first = np.full(n, NEVER, np.int64)
-    np.minimum.at(first, key, row)
-    lo = np.full((n, 3), np.inf)
-    hi = np.full((n, 3), -np.inf)
-    for k in range(3):
-        np.minimum.at(lo[:, k], key, xyz[:, k])
-        np.maximum.at(hi[:, k], key, xyz[:, k])
+    lo = np.zeros((n, 3))
+    hi = np.zeros((n, 3))
     rmax = np.zeros(n)
-    np.maximum.at(rmax, key, rad)
-    empty = first == NEVER
-    lo[empty] = 0.0
-    hi[empty] = 0.0
+    if len(key):
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+        k = key[starts]
+        first[k] = np.minimum.reduceat(row, starts)
+        lo[k] = np.minimum.reduceat(xyz, starts, axis=0)
+        hi[k] = np.maximum.reduceat(xyz, starts, axis=0)
+        rmax[k] = np.maximum.reduceat(rad, starts)
     centre = (lo + hi) / 2
     half = (hi - lo) / 2
     return first, centre, half, rmax, np.linalg.norm(half, axis=1) + rmax
@@ -91,13 +90,15 @@ def build_grid(beads: Beads, cell_mm: tuple = (3.0, 3.0, 0.5)) -> BeadGrid:
     cell = cell[order]
     xyz, rad, row = beads.xyz_m[order], beads.radius_m[order], beads.row[order]
     start = np.zeros(C + 1, np.int64)
-    np.add.at(start, cell + 1, 1)
-    start = np.cumsum(start)
+    start[1:] = np.cumsum(np.bincount(cell, minlength=C))
     c_first, c_centre, c_half, c_rad, c_reach = _boxes(cell, C, xyz, rad, row)
     bd = dims // BLOCK
     bijk = ijk[order] // BLOCK
     block = (bijk[:, 0] * bd[1] + bijk[:, 1]) * bd[2] + bijk[:, 2]
-    b_first, b_centre, b_half, b_rad, b_reach = _boxes(block, int(np.prod(bd)), xyz, rad, row)
+    by_block = np.argsort(block, kind="stable")
+    b_first, b_centre, b_half, b_rad, b_reach = _boxes(block[by_block], int(np.prod(bd)),
+                                                       xyz[by_block], rad[by_block],
+                                                       row[by_block])
     return BeadGrid(origin_m=lo, cell_m=g, dims=dims, start=start, xyz_m=np.ascontiguousarray(xyz),
                     radius_m=rad, row=row, layer=beads.layer[order], cell_first=c_first,
                     cell_centre=c_centre, cell_half=c_half, cell_radius=c_rad,

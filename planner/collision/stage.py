@@ -35,7 +35,7 @@ class CollisionOptions:
     leans: tuple = (0.15, 0.3, 0.45, 0.6, 0.8, 1.0)   # fractions of the way to vertical, then
                                                       # to the normal (each with a few spins)
     lean_spins_deg: tuple = (0, 45, -45, 90, -90)
-    budget_passes: float = 8.0          # candidate poses tried <= this x rows + 50,000
+    budget_passes: float = 8.0          # candidate poses tried <= this x rows + 20,000
     aim_tilts_deg: tuple = (20, 25, 30, 35, 40)     # axes tried anywhere in the cone, last
     aim_azimuths_deg: tuple = (0, 30, -30, 60, -60, 90, -90, 120, -120, 180)
 
@@ -272,22 +272,17 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
     candidates += [(("aim", np.radians(az)), np.radians(tilt), np.radians(a))
                    for tilt in opts.aim_tilts_deg if tilt <= max_tilt_deg
                    for az in opts.aim_azimuths_deg for a in opts.lean_spins_deg]
-    # rounds of shorter fades for what is left: neighbouring rows may need different changes.
-    # The candidate poses tried (IK + clearance each) are bounded by a budget in rows, so a part
+    # the candidate poses tried (IK + clearance each) are bounded by a budget in rows, so a part
     # where nothing clears costs a few passes, not hundreds
-    budget = [opts.budget_passes * len(traj) + 50_000]
-    for ramp in (opts.ramp_mm, opts.ramp_mm / 2, opts.ramp_mm / 4):
-        pending = [(seg, *_weights(seg, group, s_mm, ramp))
-                   for seg in _window(bad, group, s_mm, ramp)]
-        pending = _avoid_round(pending, candidates, traj, R, q, quat, d, ideal, limit,
-                               max_tilt_deg, ik, joint_ok, cell, measure, moved_spin, moved_lean,
-                               budget)
-        bad = np.array(sorted(int(x) for seg, rows, _ in pending
-                              for x in rows[(rows >= seg[0]) & (rows <= seg[1])]
-                              if d[x] < limit - 1e-12), np.int64)
-        if not bad.size:
-            break
-    unresolved_rows = [int(x) for x in bad]
+    budget = [opts.budget_passes * len(traj) + 20_000]
+    pending = [(seg, *_weights(seg, group, s_mm, opts.ramp_mm))
+               for seg in _window(bad, group, s_mm, opts.ramp_mm)]
+    pending = _avoid(pending, candidates, traj, R, q, quat, d, ideal, limit,
+                           max_tilt_deg, ik, joint_ok, cell, measure, moved_spin, moved_lean,
+                           budget)
+    unresolved_rows = sorted(int(x) for seg, rows, _ in pending
+                             for x in rows[(rows >= seg[0]) & (rows <= seg[1])]
+                             if d[x] < limit - 1e-12)
     rep.stage_s["avoid"] = time.perf_counter() - t
     code = traj.unreachable.copy()
     if unresolved_rows:
@@ -395,7 +390,7 @@ def summarise(rep: CollisionReport, traj: Trajectory, c: Clearance | None, names
         rep.per_layer_min_mm = [None if not np.isfinite(v) else round(float(v), 3) for v in m]
 
 
-def _avoid_round(pending, candidates, traj, R, q, quat, d, ideal, limit, max_tilt_deg, ik,
+def _avoid(pending, candidates, traj, R, q, quat, d, ideal, limit, max_tilt_deg, ik,
                  joint_ok, cell, measure, moved_spin, moved_lean, budget):
     """Try the candidates in order on every pending segment (seg, rows, fade weights); a segment
     takes the first candidate that clears its core and leaves no row of its fade worse than it

@@ -662,6 +662,10 @@ def _summary_rows(r: Mapping) -> list[tuple[str, str, str]]:
                 f"(limit {_fmt(c.get('clearance_mm'))} mm; {_fmt(under)} rows under; "
                 f"{_fmt(c.get('points_moved'))} points moved by avoidance)",
                 "ok" if under == 0 else "bad")
+            if c.get("robot_bed_min_mm") is not None:
+                low = int(c.get("robot_rows_under") or 0)
+                add("Robot links to bed min", f"{_fmt(c.get('robot_bed_min_mm'))} mm "
+                    f"({_fmt(low)} rows under)", "ok" if low == 0 else "bad")
     jm, need = m.get("joint_margin_min_deg"), lim.get("joint_margin_deg")
     state = "" if jm is None or need is None else ("ok" if jm >= need - 1e-6 else "bad")
     per = ", ".join(f"J{k + 1} {_fmt(v, 1)}" for k, v in enumerate(m.get("joint_margin_deg") or []))

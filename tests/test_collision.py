@@ -181,7 +181,7 @@ def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
     tfile.write_text(tool)
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "planner", "-q", "plan", str(gcode), "-o", str(out),
-                        "--tool", str(tfile), "--collision", "--clearance", "2.5"],
+                        "--tool", str(tfile), "--clearance", "2.5"],   # checks on by default
                        capture_output=True,
                        text=True)
     assert r.returncode == 3, r.stderr
@@ -191,6 +191,7 @@ def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
     assert pts and all(p["reason"] == "collision" for p in pts)
     assert all(" vs " in p["what"] and p["clearance_mm"] < 2.5 for p in pts)
     assert not list(out.glob("*.mod"))
+    assert rep["metrics"]["collision"]["enabled"] and rep["metrics"]["collision"]["checked"]
     clear = (out / "flat_clearance.csv").read_text().splitlines()
     traj_rows = (out / "flat_traj.csv").read_text().splitlines()
     assert clear[0] == "clearance" and len(clear) == len(traj_rows)

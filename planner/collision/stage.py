@@ -35,7 +35,7 @@ class CollisionOptions:
     leans: tuple = (0.15, 0.3, 0.45, 0.6, 0.8, 1.0)   # fractions of the way to vertical, then
                                                       # to the normal (each with a few spins)
     lean_spins_deg: tuple = (0, 45, -45, 90, -90)
-    budget_passes: float = 8.0          # candidate poses tried <= this x rows + 20,000
+    budget_passes: float = 16.0         # candidate poses tried <= this x rows + 200,000
     aim_tilts_deg: tuple = (20, 25, 30, 35, 40)     # axes tried anywhere in the cone, last
     aim_azimuths_deg: tuple = (0, 30, -30, 60, -60, 90, -90, 120, -120, 180)
 
@@ -274,7 +274,7 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
                    for az in opts.aim_azimuths_deg for a in opts.lean_spins_deg]
     # the candidate poses tried (IK + clearance each) are bounded by a budget in rows, so a part
     # where nothing clears costs a few passes, not hundreds
-    budget = [opts.budget_passes * len(traj) + 20_000]
+    budget = [opts.budget_passes * len(traj) + 200_000]
     pending = [(seg, *_weights(seg, group, s_mm, opts.ramp_mm))
                for seg in _window(bad, group, s_mm, opts.ramp_mm)]
     pending = _avoid(pending, candidates, traj, R, q, quat, d, ideal, limit,

@@ -47,9 +47,9 @@ class WindowSolver:
         key = (n, max_iter)
         if key in self._cache:
             return self._cache[key]
-        # MX with a mapped FK keeps the expression graph (and its derivatives) one FK long
-        # whatever the window length: an SX graph of n FK copies takes seconds per 100 points
-        # to build and differentiate
+        # the problem is written in MX over a mapped FK (one FK long whatever the window) and
+        # expanded to SX when built: the SX Hessian evaluates ~6x faster than the MX one and
+        # the expansion of the map costs ~1 s for 256 points, once per window length
         Q = ca.MX.sym("q", 6, n)
         P = ca.MX.sym("p", 3, n)          # target TCP positions (base frame)
         Z = ca.MX.sym("z", 3, n)          # reference tool axes (base frame)
@@ -70,7 +70,8 @@ class WindowSolver:
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.max_iter": max_iter, "ipopt.tol": 1e-10,
                 "ipopt.constr_viol_tol": 1e-11, "ipopt.acceptable_iter": 0,
-                "ipopt.bound_relax_factor": 0.0, "ipopt.mu_strategy": "adaptive"}
+                "ipopt.bound_relax_factor": 0.0, "ipopt.mu_strategy": "adaptive",
+                "expand": True}
         s = ca.nlpsol(f"repair{n}_{max_iter}", "ipopt", nlp, opts)
         self._cache[key] = s
         return s

@@ -63,7 +63,10 @@ times (<= 0.05 s and <= `travel_step_m` of TCP path apart), so their finite diff
 velocities and weighted mean accelerations: within the limits. Its TCP follows no straight line,
 so FK at ten times the rows is checked against what is printed so far (within `radius_m`) +
 clearance and the bed; where it dips the safe height goes up by the deficit + clearance and the
-move is replanned, up to 100 mm above the part's top; beyond that the plan is an InfeasiblePlan.
+move is replanned, up to 100 mm above the part's top. Then other routes are searched: the tool
+turned upright on the lift and lower (it swings least), a via configuration at the safe height
+(above either end or their midpoint, several orientations and joint seeds), straight lifts up to
+300 mm; only when none clears is the plan an InfeasiblePlan.
 """
 from __future__ import annotations
 
@@ -1360,7 +1363,6 @@ def _invert_profile(prof: dict, leg: np.ndarray, s: np.ndarray) -> tuple[np.ndar
 
 _JOINT_ROW_S = 0.05       # reconfiguration moves: rows at most this far apart in time ...
 _CHECK_SUB = 10           # ... with the TCP checked at this many points per row interval
-_SAFE_CAP_M = 0.1         # highest safe height of a reconfiguration above the part's top
 
 
 def _near_max(hm: _HeightMap, xy: np.ndarray, radius: float) -> np.ndarray:
@@ -1436,23 +1438,149 @@ def _joint_move(q0: np.ndarray, q1: np.ndarray, vel: np.ndarray, acc: np.ndarray
     return dict(t=t[rows], q=qd[rows], v=v[rows], xyz_dense=xd)
 
 
+def _turn_to_vertical(quat: np.ndarray) -> np.ndarray:
+    """The tool orientation turned by the smallest rotation that points its axis (z) straight
+    down, spin kept: an upright tool swings least when the wrist turns."""
+    w, x, y, z = quat
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    a, down = R[:, 2], np.array([0.0, 0.0, -1.0])
+    c = float(np.clip(a @ down, -1.0, 1.0))
+    axis = np.cross(a, down)
+    n = np.linalg.norm(axis)
+    if n < 1e-9:
+        return quat.copy()
+    ang = np.arctan2(n, c)
+    h = np.concatenate(([np.cos(ang / 2)], np.sin(ang / 2) * axis / n))   # rotation a -> down
+    hw, hx, hy, hz = h
+    out = np.array([hw * w - hx * x - hy * y - hz * z, hw * x + hx * w + hy * z - hz * y,
+                    hw * y - hx * z + hy * w + hz * x, hw * z + hx * y - hy * x + hz * w])
+    return out / np.linalg.norm(out)
+
+
+def _lift_leg(p: np.ndarray, quat: np.ndarray, qn: np.ndarray, zs: float, up: bool,
+              quat_top: np.ndarray | None, spec: TravelSpec):
+    """Straight vertical leg between p and p at height zs on qn's branch (up: p excluded, top
+    included; down: top included, p excluded), the tool turning from quat at p to quat_top at the
+    top (None: no turn). (xyz, quat, q) or None where the IK has no continuous path."""
+    n = max(1, int(np.ceil((zs - p[2]) / spec.travel_step_m - 1e-9)))
+    if quat_top is not None:
+        turn = np.degrees(2.0 * np.arccos(min(1.0, abs(float(quat @ quat_top)))))
+        n = max(n, int(np.ceil(turn / spec.travel_step_deg - 1e-9)))
+    f = np.arange(1, n + 1) / n if up else np.arange(0, n) / n
+    h = f if up else 1.0 - f                      # height fraction: 0 at p, 1 at the top
+    xyz = np.tile(p, (n, 1))
+    xyz[:, 2] = p[2] + (zs - p[2]) * h
+    quats = (np.tile(quat, (n, 1)) if quat_top is None
+             else _slerp(np.tile(quat, (n, 1)), np.tile(quat_top, (n, 1)), h))
+    q = np.asarray(spec.ik(xyz, quats, np.tile(qn, (n, 1))), float)
+    seq = np.vstack((qn, q)) if up else np.vstack((q, qn))
+    if not np.all(np.isfinite(q)) or np.abs(np.diff(seq, axis=0)).max() > spec.travel_max_dq_rad:
+        return None
+    return xyz, quats, q
+
+
+def _joint_route(knots: list, vel, acc, jerk, fk: FkFn, step: float, hm: "_HeightMap",
+                 radius: float, clr: float) -> tuple[dict, float]:
+    """Rest-to-rest joint moves through the knots (joint vectors), as one piece: rows with the
+    time from the first knot (at rest at every via) and the TCP's worst dip below what is
+    printed nearby + clearance and below the bed + clearance (deficit, m; <= 0: clear)."""
+    ts, qs, vs, deficit, t0 = [], [], [], -np.inf, 0.0
+    for qa, qb in zip(knots[:-1], knots[1:]):
+        mv = _joint_move(qa, qb, vel, acc, jerk, fk, step)
+        xd = mv["xyz_dense"]
+        need = np.maximum(_near_max(hm, xd[:, :2], radius) + clr, clr)
+        deficit = max(deficit, float((need - xd[:, 2]).max()))
+        v = mv["v"].copy()
+        v[-1] = 0.0
+        ts.append(mv["t"] + t0)
+        qs.append(mv["q"])
+        vs.append(v)
+        t0 += float(mv["t"][-1])
+    return dict(t=np.concatenate(ts), q=np.vstack(qs), v=np.concatenate(vs)), deficit
+
+
+_SAFE_CAPS_M = (0.1, 0.3)   # highest safe heights of a reconfiguration above the part's top:
+#                             every route under the first, then straight lifts under the second
+
+
+def _reconfigure_one(pe, pb, qte, qtb, qe, qb, z_start: float, top: float, hm, spec,
+                     vel, acc, jerk):
+    """The first route that clears for one reconfiguring travel, searched in this order:
+    1. lift straight (tool as at the run end), one joint move, lower straight; the safe height
+       rises by the dip + clearance while under the first cap;
+    2. the same with the tool turned upright on the way up and down (an upright tool swings
+       least while the wrist turns);
+    3. through a via configuration: at the safe height above either end or their midpoint, tool
+       upright or as at either end, joints nearest either end or their mean;
+    4. straight lifts up to the second cap.
+    Returns (route dict, tried) or (None, tried)."""
+    clr, step = spec.clearance_m, spec.travel_step_m
+    upright_e, upright_b = _turn_to_vertical(qte), _turn_to_vertical(qtb)
+    tried = 0
+
+    def attempt(zs: float, cap: float, top_e, top_b, vias):
+        nonlocal tried
+        while True:
+            tried += 1
+            up = _lift_leg(pe, qte, qe, zs, True, top_e, spec)
+            dn = _lift_leg(pb, qtb, qb, zs, False, top_b, spec)
+            if up is None or dn is None:
+                return None
+            knots = [up[2][-1], *vias(zs, up[2][-1], dn[2][0]), dn[2][0]]
+            if any(k is None for k in knots):
+                return None
+            mv, deficit = _joint_route(knots, vel, acc, jerk, spec.fk, step, hm,
+                                       spec.radius_m, clr)
+            if deficit <= 1e-9:
+                return dict(up=up, dn=dn, mv=mv, zs=zs)
+            zs += deficit + clr
+            if zs > cap:
+                return None
+
+    def no_via(zs, qa, qb_):
+        return []
+
+    def via(xy, quat, seed):
+        def make(zs, qa, qb_):
+            qn = {"e": qa, "b": qb_, "mid": 0.5 * (qa + qb_)}[seed]
+            q = np.asarray(spec.ik(np.array([[xy[0], xy[1], zs]]), quat[None], qn[None]), float)[0]
+            return [q if np.all(np.isfinite(q)) else None]
+        return make
+
+    cap1, cap2 = top + _SAFE_CAPS_M[0], top + _SAFE_CAPS_M[1]
+    mid = 0.5 * (pe[:2] + pb[:2])
+    routes = [(z_start, cap1, None, None, no_via), (z_start, cap1, upright_e, upright_b, no_via)]
+    routes += [(z_start, cap1, te, tb, via(xy, quat, seed))
+               for xy in (mid, pe[:2], pb[:2]) for quat in (upright_e, upright_b, qte, qtb)
+               for seed in ("mid", "e", "b") for te, tb in ((None, None), (upright_e, upright_b))]
+    high = max(z_start, cap1)
+    routes += [(high, cap2, None, None, no_via), (high, cap2, upright_e, upright_b, no_via)]
+    for args in routes:
+        r = attempt(*args)
+        if r is not None:
+            return r, tried
+    return None, tried
+
+
 def _reconfigure_travels(traj: Trajectory, travels: np.ndarray, e_rows: np.ndarray,
                          b_rows: np.ndarray, z0: np.ndarray, pts: np.ndarray, pts_run: np.ndarray,
                          spec: TravelSpec, lim: TimingLimits) -> dict:
-    """Travels with no continuous Cartesian joint path (branch change, spin jump): straight lift
-    on the ending run's branch to a safe height, a jerk-limited joint-space move to the next
-    run's start lifted to that height on ITS branch, straight lower. The joint move's TCP is no
-    straight line, so it is checked densely against what is printed so far (pts up to motion
-    `travels[i]`, cells within radius_m) + clearance and the bed; where it dips, the safe height
-    goes up by the deficit + clearance, up to _SAFE_CAP_M above the part's top.
+    """Travels with no continuous Cartesian joint path (branch change, spin jump): lifted on the
+    ending run's branch to a safe height, a jerk-limited joint-space move to the next run's
+    start lifted to that height on ITS branch, lowered. The joint move's TCP is no straight line,
+    so it is checked densely against what is printed so far (pts up to motion `travels[i]`,
+    cells within radius_m) + clearance and the bed; where it dips, the safe height goes up, and
+    other routes are searched (_reconfigure_one) before the plan is declared infeasible.
     Points as _travel_paths (piece 3: the joint move, with t_j / v_j from its start)."""
     vel = np.asarray(lim.vel_rad_s, float) * lim.vel_scale * (1.0 - 1e-6)
     acc = np.asarray(lim.acc_rad_s2, float) * (1.0 - 1e-6)
     jerk = (np.asarray(lim.jerk_rad_s3, float) if lim.jerk_rad_s3 is not None else 10.0 * acc)
     hm = _HeightMap(pts, max(spec.radius_m * 0.5, 1e-4))
     filled = 0
-    cap = float(pts[:, 2].max()) + _SAFE_CAP_M
-    step, clr = spec.travel_step_m, spec.clearance_m
+    top = float(pts[:, 2].max())
+    clr = spec.clearance_m
     parts = []
     z_safe = np.zeros(travels.size)
     for i, r in enumerate(travels):
@@ -1464,36 +1592,17 @@ def _reconfigure_travels(traj: Trajectory, travels: np.ndarray, e_rows: np.ndarr
         qte, qtb = np.asarray(traj.quat_wxyz[e], float), np.asarray(traj.quat_wxyz[b], float)
         qe, qb = np.asarray(traj.q_rad[e], float), np.asarray(traj.q_rad[b], float)
         zs = max(float(z0[i]), max(pe[2], pb[2]) + clr)
-        while True:
-            legs = []
-            for p, quat, qn, up in ((pe, qte, qe, True), (pb, qtb, qb, False)):
-                n = max(1, int(np.ceil((zs - p[2]) / step - 1e-9)))
-                f = np.arange(1, n + 1) / n if up else np.arange(0, n) / n
-                xyz = np.tile(p, (n, 1))
-                xyz[:, 2] = zs + (p[2] - zs) * (1.0 - f) if up else zs + (p[2] - zs) * f
-                q = np.asarray(spec.ik(xyz, np.tile(quat, (n, 1)), np.tile(qn, (n, 1))), float)
-                seq = np.vstack((qn, q)) if up else np.vstack((q, qn))
-                if not np.all(np.isfinite(q)) or np.abs(np.diff(seq, axis=0)).max() > spec.travel_max_dq_rad:
-                    raise InfeasiblePlan(
-                        f"a reconfiguring travel cannot lift straight to {zs * 1e3:.1f} mm on its "
-                        f"run's IK branch (at ({p[0] * 1e3:.1f}, {p[1] * 1e3:.1f}) mm, layer "
-                        f"{int(traj.layer[b])})")
-                legs.append((xyz, np.tile(quat, (n, 1)), q))
-            (x_up, qt_up, q_up), (x_dn, qt_dn, q_dn) = legs
-            mv = _joint_move(q_up[-1], q_dn[0], vel, acc, jerk, spec.fk, step)
-            xd = mv["xyz_dense"]
-            need = np.maximum(_near_max(hm, xd[:, :2], spec.radius_m) + clr, clr)
-            deficit = float((need - xd[:, 2]).max())
-            if deficit <= 1e-9:
-                break
-            zs += deficit + clr
-            if zs > cap:
-                raise InfeasiblePlan(
-                    f"a travel needing a joint-space reconfiguration (IK branch or spin change) "
-                    f"finds no safe height up to {_SAFE_CAP_M * 1e3:.0f} mm above the part "
-                    f"(from ({pe[0] * 1e3:.1f}, {pe[1] * 1e3:.1f}, {pe[2] * 1e3:.1f}) mm, layer "
-                    f"{int(traj.layer[b])})", payload=[int(r)])
-        z_safe[i] = zs
+        route, tried = _reconfigure_one(pe, pb, qte, qtb, qe, qb, zs, top, hm, spec,
+                                        vel, acc, jerk)
+        if route is None:
+            raise InfeasiblePlan(
+                f"a travel needing a joint-space reconfiguration (IK branch or spin change) "
+                f"finds no safe height up to {_SAFE_CAPS_M[-1] * 1e3:.0f} mm above the part "
+                f"({tried} routes tried: straight and upright lifts, via configurations; from "
+                f"({pe[0] * 1e3:.1f}, {pe[1] * 1e3:.1f}, {pe[2] * 1e3:.1f}) mm, layer "
+                f"{int(traj.layer[b])})", payload=[int(r)])
+        (x_up, qt_up, q_up), (x_dn, qt_dn, q_dn), mv = route["up"], route["dn"], route["mv"]
+        z_safe[i] = route["zs"]
         nj = mv["t"].size
         # the lower's first point is the joint move's end; the last is the next start itself
         x_dn_pts = np.vstack((x_dn[1:], pb[None]))
@@ -1505,7 +1614,6 @@ def _reconfigure_travels(traj: Trajectory, travels: np.ndarray, e_rows: np.ndarr
         nan = np.full(nu + nj + nd, np.nan)
         tj, vj = nan.copy(), nan.copy()
         tj[nu:nu + nj], vj[nu:nu + nj] = mv["t"], mv["v"]
-        vj[nu + nj - 1] = 0.0
         parts.append(dict(xyz=np.vstack((x_up, xj, x_dn_pts)), quat=np.vstack((qt_up, qtj, qt_dn_pts)),
                           q=np.vstack((q_up, mv["q"], q_dn_pts)), travel=np.full(nu + nj + nd, r),
                           piece=np.repeat([0, 3, 2], [nu, nj, nd]), t_j=tj, v_j=vj))

@@ -682,11 +682,46 @@ def test_branch_change_travels_by_a_checked_joint_space_move():
     assert rep0.travel_z_m[1] == pytest.approx(0.010 + spec.clearance_m)
 
 
-def test_branch_change_without_a_safe_height_is_infeasible(monkeypatch):
-    # a tool that dips more than any allowed height: the plan is refused, not driven into the part
+def test_branch_change_under_a_low_cap_searches_an_upright_route(monkeypatch):
+    # no straight lift under 12 mm above the part clears the 13.4 mm dip of the swinging lean:
+    # the search turns the tool upright on the lift and the lower, and the wrist turns at 12 mm
     import planner.timing as timing
-    monkeypatch.setattr(timing, "_SAFE_CAP_M", 0.012)
-    with pytest.raises(timing.InfeasiblePlan, match="no safe height"):
+    monkeypatch.setattr(timing, "_SAFE_CAPS_M", (0.012, 0.012))
+    traj, spec, out, rep = _branch_change_plan()
+    assert rep.reconfigured_travels == 1
+    z_safe = rep.travel_z_m[1]
+    assert z_safe <= 0.010 + 0.012 + 1e-9
+    i0 = np.flatnonzero(out.run == 1).max()
+    i1 = np.flatnonzero(out.run == 2).min() - 1
+    rows = np.arange(i0 + 1, i1)
+    lifted = rows[np.abs(out.xyz_m[rows, 2] - z_safe) < 1e-9]
+    _, quat = fk_lean(out.q_rad[lifted])
+    w, x, y, z = quat.T
+    axis_z = 1 - 2 * (x * x + y * y)                 # z of the tool axis (R[2, 2])
+    assert np.all(axis_z < -np.cos(np.radians(0.5)))  # upright within 0.5 deg where the wrist turns
+    # the joint path between every pair of travel rows off the straight lift and lower stays
+    # above the tower, and every one above the bed
+    done = out.xyz_m[:i0 + 1][out.extrude[:i0 + 1]]
+    vertical = ((np.hypot(*(out.xyz_m[rows, :2] - out.xyz_m[i0, :2]).T) < 1e-9)
+                | (np.hypot(*(out.xyz_m[rows, :2] - out.xyz_m[i1, :2]).T) < 1e-9))
+    assert (~vertical).sum() >= 10
+    low = np.inf
+    for i in rows[~vertical]:
+        for f in np.linspace(0.0, 1.0, 9):
+            p, _ = fk_lean((1 - f) * out.q_rad[i - 1] + f * out.q_rad[i])
+            near = np.hypot(*(done[:, :2] - p[0, :2]).T) <= 0.002
+            if near.any():
+                low = min(low, p[0, 2] - done[near, 2].max())
+            assert p[0, 2] >= 0.0003 - 1e-9
+    assert low >= 0.5 * spec.clearance_m
+
+
+def test_branch_change_without_any_clear_route_is_infeasible(monkeypatch):
+    # printed material standing 1 m high everywhere: no lift, turn or via clears it, the plan is
+    # refused naming what was searched
+    import planner.timing as timing
+    monkeypatch.setattr(timing, "_near_max", lambda hm, xy, radius: np.full(len(xy), 1.0))
+    with pytest.raises(timing.InfeasiblePlan, match=r"no safe height up to 300 mm .*routes tried"):
         _branch_change_plan()
 
 

@@ -19,14 +19,19 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# files with rotary words are planned with the machine they were written for (as in the tests)
+MACHINES = {"s4_pi_side_paint_BC_G93.gcode": "s4_core_r_theta",
+            "open5x_propeller_UV.gcode": "open5x"}
 
 
 def plan(gcode: Path, extra: list[str]) -> dict:
     with tempfile.TemporaryDirectory() as out:
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
+        machine = ["--machine", MACHINES[gcode.name]] if gcode.name in MACHINES else []
         r = subprocess.run([sys.executable, "-m", "planner", "-q", "plan", str(gcode), "-o", out,
-                            "--no-rapid", *extra], capture_output=True, text=True, cwd=ROOT)
+                            "--no-rapid", *machine, *extra], capture_output=True, text=True,
+                           cwd=ROOT)
         wall = time.perf_counter() - t
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         row = {"file": str(gcode), "exit": r.returncode, "wall_s": round(wall, 1),
@@ -56,9 +61,10 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "gcode"))
     ap.add_argument("--md")
+    ap.add_argument("--only", default="*.gcode", help="file name pattern")
     ap.add_argument("extra", nargs="*")
     a = ap.parse_args()
-    files = sorted(Path(a.data).rglob("*.gcode"))
+    files = sorted(Path(a.data).rglob(a.only))
     rows = []
     for f in files:
         rows.append(plan(f, a.extra))

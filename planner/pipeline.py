@@ -247,18 +247,22 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     traj, orep = plan_orientation(tp, nr, cell, opts.orient, progress=bar("orient"))
     stage_s["orient"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    traj, crep, part = _collision_stage(traj, cell, opts)
-    stage_s["collision"] = time.perf_counter() - t
-
     timing = None
     travel_problem = None
     reduction = None
     clear = None
-    if orep.unreachable_count == 0 and crep.unresolved_count == 0:
+    # collision after the point reduction: the beads come from every point, the checks and the
+    # avoidance run on the targets the robot is sent to (a fifth of the rows on a sliced part)
+    full = traj
+    if orep.unreachable_count == 0:
         t = time.perf_counter()
         traj, reduction = reduce_points(traj, opts.reduce)
         stage_s["reduce"] = time.perf_counter() - t
+    t = time.perf_counter()
+    traj, crep, part = _collision_stage(traj, cell, opts, full)
+    stage_s["collision"] = time.perf_counter() - t
+
+    if orep.unreachable_count == 0 and crep.unresolved_count == 0:
         t = time.perf_counter()
         limits, travel = timing_setup(cell, opts)
         try:
@@ -289,8 +293,12 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
 
 # ---- collision (planner/collision): a stage of its own between orientation and timing ----------
 
-def _collision_stage(traj: Trajectory, cell: Cell, opts: PlanOptions):
+def _collision_stage(traj: Trajectory, cell: Cell, opts: PlanOptions,
+                     full: Trajectory | None = None):
+    """Check and avoidance on traj; `full`: the unreduced trajectory traj was reduced from (its
+    every point lays the part)."""
     from .collision import check_and_avoid
+    from .collision.stage import printed_part
     o = opts.orient
     lo = cell.robot.lower_rad + np.radians(o.joint_margin_deg)
     hi = cell.robot.upper_rad - np.radians(o.joint_margin_deg)
@@ -298,9 +306,12 @@ def _collision_stage(traj: Trajectory, cell: Cell, opts: PlanOptions):
 
     def joint_ok(q):
         return np.all((q >= lo) & (q <= hi), axis=1) & (np.abs(q[:, 4]) >= wrist)
+    part = None
+    if full is not None and full is not traj and opts.collision.enabled and cell.tool.collision:
+        part = printed_part(full, opts.collision)
     traj, crep, _, part = check_and_avoid(traj, cell, opts.collision,
                                           lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
-                                          o.max_tilt_deg, joint_ok)
+                                          o.max_tilt_deg, joint_ok, part)
     return traj, crep, part
 
 

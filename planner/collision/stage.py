@@ -214,12 +214,14 @@ def _weights(seg, group, s_mm, ramp_mm):
 
 
 def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt_deg: float,
-                    joint_ok) -> tuple[Trajectory, CollisionReport, Clearance | None,
-                                        PrintedPart | None]:
-    """Clearance of every pose of the orientation stage's trajectory and avoidance below the
-    limit. `ik(xyz_m, quat, q_near) -> q` re-solves on q_near's branch (NaN where none);
-    `joint_ok(q) -> bool (K,)` says whether joints keep the margins. Also returns the part
-    model, for `final_clearance` of the timed trajectory."""
+                    joint_ok, part: PrintedPart | None = None
+                    ) -> tuple[Trajectory, CollisionReport, Clearance | None,
+                               PrintedPart | None]:
+    """Clearance of every pose of traj and avoidance below the limit. `ik(xyz_m, quat, q_near)
+    -> q` re-solves on q_near's branch (NaN where none); `joint_ok(q) -> bool (K,)` says whether
+    joints keep the margins. `part`: the part model of the orientation stage's full trajectory
+    when traj is its reduction (the beads of every point; only the kept targets are checked);
+    None: the part traj lays. Also returns the part model, for `final_clearance`."""
     opts.validate()
     t0 = time.perf_counter()
     rep = CollisionReport(enabled=opts.enabled, clearance_mm=opts.clearance_mm,
@@ -227,14 +229,17 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
     if not opts.enabled or not cell.tool.collision:
         return traj, rep, None, None
     shapes = tool_shapes(cell, opts)
-    part = printed_part(traj, opts)
+    up_to = part.rows_of(traj) if part is not None else None
+    if up_to is None:
+        part = printed_part(traj, opts)
+        up_to = np.arange(len(traj))
     grid = part.grid
     rows_all = np.arange(len(traj))
     printing = printing_rows(traj, opts.tip_exclude_mm)
     cap, limit = opts.cap * 1e-3, opts.clearance_mm * 1e-3
 
     def measure(rows, xyz, quat):
-        return clearance(xyz, quat, rows, printing[rows], shapes, grid, cap)
+        return clearance(xyz, quat, up_to[rows], printing[rows], shapes, grid, cap)
 
     before = measure(rows_all, traj.xyz_m, traj.quat_wxyz)
     rep.stage_s["check"] = time.perf_counter() - t0
@@ -313,8 +318,17 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
                        "reason": "collision", "clearance_mm": float(after.distance_m[i] * 1e3),
                        "what": after.describe(int(i), names)}
                       for i in unresolved_rows[:10_000]]
-    part = replace(part, known=after, xyz_m=out.xyz_m, quat_wxyz=out.quat_wxyz,
-                   printing=printing)
+    # what is known, by row of the part's trajectory (rows traj does not keep: unknown)
+    n = len(part.source_row)
+    known = Clearance(np.zeros(n), np.full(n, -1, np.int64), np.zeros(n, np.int8),
+                      np.full(n, -1, np.int32))
+    xyz, quat_k, pr = np.full((n, 3), np.nan), np.full((n, 4), np.nan), np.zeros(n, bool)
+    mine = (np.asarray(traj.source_row) >= 0) & (up_to >= 0)
+    k = up_to[mine]
+    for f in ("distance_m", "shape", "against", "layer"):
+        getattr(known, f)[k] = getattr(after, f)[mine]
+    xyz[k], quat_k[k], pr[k] = out.xyz_m[mine], out.quat_wxyz[mine], printing[mine]
+    part = replace(part, known=known, xyz_m=xyz, quat_wxyz=quat_k, printing=pr)
     return out, rep, after, part
 
 

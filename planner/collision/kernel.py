@@ -118,8 +118,8 @@ def part_clearance(t, R, up_to_row, use_printing, best_in,
     tol of the exact distance (many beads under the nozzle are all at nearly the same distance;
     telling them apart costs time and changes nothing)."""
     K = t.shape[0]
-    nx, ny, nz = dims[0], dims[1], dims[2]
-    bnx, bny, bnz = nx // block, ny // block, nz // block
+    ny, nz = dims[1], dims[2]
+    bny, bnz = ny // block, nz // block
     Rw = np.empty((3, 3))
     pw = np.empty(3)
     lo_c = np.empty(3, np.int64)

@@ -14,7 +14,7 @@ import numpy as np
 from ..errors import InputError
 from ..kinematics import branch_of, matrix_to_quat, quat_to_matrix
 from ..trajectory import REACH_COLLISION, REACH_OK, Trajectory
-from .clearance import AGAINST_BED, Clearance, ToolShapes, clearance
+from .clearance import Clearance, ToolShapes, clearance
 from .grid import BeadGrid, build_grid
 from .part import bead_samples
 from .shapes import without_tip

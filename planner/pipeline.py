@@ -354,8 +354,9 @@ def _final_clearance(traj, cell, opts, crep, part, clear=None):
     if clear is None or len(clear.distance_m) != len(traj):
         clear = final_clearance(traj, cell, opts.collision, part)
     if clear is not None:
-        summarise(crep, traj, clear, tool_shapes(cell, opts.collision).names,
-                  link_clearance(cell, traj.q_rad))
+        shapes = tool_shapes(cell, opts.collision)
+        summarise(crep, traj, clear, shapes.names,
+                  link_clearance(cell, traj.q_rad, (traj.xyz_m, traj.quat_wxyz, shapes.whole)))
     return clear
 
 

@@ -257,3 +257,41 @@ def test_short_hops_at_print_height_count_as_printing():
     assert p[5] and p[6]                      # the 0.4 mm hop between the two lines
     assert not p[-10:].any()                  # far along the 10 mm travel
     assert not printing_rows(traj, 0.0)[5]
+
+
+def test_forearm_against_the_tool_matches_dense_samples():
+    """Elbow and forearm capsules against the tool's shapes (poses from FK): the golden-section
+    minimum along each link (the forearm stopping short of the wrist centre) against 2,001
+    points per link, within 1 um; a wrist bent far puts the extruder near the forearm."""
+    from planner.collision.robot import LINKS, TOOL_LINKS, link_clearance, wrist_cut
+    from planner.collision.shapes import signed_distance
+    from planner.kinematics import inv_pose, joint_frames, quat_to_matrix
+    from planner.pipeline import tcp_fk
+    cell = load_cell()
+    shapes = tool_shapes(cell, CollisionOptions())
+    rng = np.random.default_rng(5)
+    q = rng.uniform(cell.robot.lower_rad, cell.robot.upper_rad, (150, 6))
+    xyz, quat = tcp_fk(cell, q)
+    got = link_clearance(cell, q, (xyz, quat, shapes.whole))
+    F = joint_frames(cell.robot, q)
+    T = inv_pose(cell.wobj)
+    p = F[:, :, :3, 3] @ T[:3, :3].T + T[:3, 3]
+    R = quat_to_matrix(quat).reshape(-1, 3, 3)
+    a = np.stack([p[:, i] for _, i, _, _ in LINKS], axis=1)
+    b = wrist_cut(a, np.stack([p[:, j] for _, _, j, _ in LINKS], axis=1),
+                  np.array([cell.robot.link_radius_m[k] for *_, k in LINKS]))
+    t = np.linspace(0.0, 1.0, 2001)[None, :, None]
+    want = np.full(len(q), np.inf)
+    for n, (name, i, j, k) in enumerate(LINKS):
+        if name not in TOOL_LINKS:
+            continue
+        pts = a[:, n, None] + t * (b[:, n, None] - a[:, n, None])
+        local = np.einsum("nji,nmj->nmi", R, pts - xyz[:, None])
+        for prim in shapes.whole:
+            d = signed_distance(prim, (local - prim.position_m) @ prim.rotation).min(axis=1)
+            want = np.minimum(want, d - cell.robot.link_radius_m[k])
+    tool_rows = got.against >= 0
+    assert tool_rows.sum() >= 5
+    assert np.abs(got.distance_m[tool_rows] - want[tool_rows]).max() < 1e-6
+    assert np.all(got.distance_m <= want + 1e-9)
+    assert " vs " in got.describe(int(np.flatnonzero(tool_rows)[0]))

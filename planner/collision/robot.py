@@ -1,7 +1,8 @@
 """The robot's links against the bed: capsules along the kinematic skeleton (upper arm joint 2 ->
 joint 3, elbow joint 3 -> joint 4, forearm joint 4 -> wrist centre, wrist centre -> flange) with
 the radii of the robot model's <nps_links> (models/make_urdfs.py), and the bed as the table slab
-under z = 0 of the wobj over its area (the whole plane where the cell gives no area).
+under z = 0 of the wobj over its area (the whole plane where the cell gives no area); the elbow
+and forearm also against the tool's shapes (the wrist against the tool it carries).
 
 The distance from a segment to the slab is convex along the segment, so its minimum is found by a
 vectorised golden-section search (exact to well under a micrometre); less the capsule radius it
@@ -16,16 +17,23 @@ import numpy as np
 from ..kinematics import inv_pose, joint_frames
 
 LINKS = (("upper arm", 1, 2, 0), ("elbow", 2, 3, 1), ("forearm", 3, 4, 1), ("wrist", 4, 5, 2))
+TOOL_LINKS = ("elbow", "forearm")     # checked against the tool's shapes too
 _GOLD = (np.sqrt(5.0) - 1.0) / 2.0
 
 
 @dataclass(frozen=True)
 class LinkClearance:
-    distance_m: np.ndarray   # (N,) min over the links of the distance to the bed slab
+    distance_m: np.ndarray   # (N,) min over the links of the distance to the bed slab / tool
     link: np.ndarray         # (N,) index into LINKS of the nearest link (-1: no shapes)
+    against: np.ndarray      # (N,) -1: the bed, else the index of the tool shape
+    tool_names: list | None = None
 
     def describe(self, i: int) -> str:
-        return f"robot {LINKS[int(self.link[i])][0]} vs bed" if self.link[i] >= 0 else ""
+        if self.link[i] < 0:
+            return ""
+        k = int(self.against[i])
+        other = "bed" if k < 0 or not self.tool_names else self.tool_names[k]
+        return f"robot {LINKS[int(self.link[i])][0]} vs {other}"
 
 
 def _slab_distance(p: np.ndarray, half_xy: np.ndarray | None) -> np.ndarray:
@@ -41,11 +49,17 @@ def _slab_distance(p: np.ndarray, half_xy: np.ndarray | None) -> np.ndarray:
 def segment_slab_distance(a: np.ndarray, b: np.ndarray, half_xy: np.ndarray | None,
                           iterations: int = 60) -> np.ndarray:
     """min over t in [0, 1] of the slab distance of a + t (b - a), for segments (..., 3)."""
+    return _segment_min(lambda p: _slab_distance(p, half_xy), a, b, iterations)
+
+
+def _segment_min(dist, a: np.ndarray, b: np.ndarray, iterations: int = 60) -> np.ndarray:
+    """min over t in [0, 1] of dist(a + t (b - a)) for a distance to a convex set (convex along
+    the segment), by golden sections."""
     lo = np.zeros(a.shape[:-1])
     hi = np.ones(a.shape[:-1])
 
     def f(t):
-        return _slab_distance(a + t[..., None] * (b - a), half_xy)
+        return dist(a + t[..., None] * (b - a))
 
     for _ in range(iterations):
         c = hi - _GOLD * (hi - lo)
@@ -56,9 +70,23 @@ def segment_slab_distance(a: np.ndarray, b: np.ndarray, half_xy: np.ndarray | No
     return np.minimum(f((lo + hi) / 2), np.minimum(f(np.zeros_like(lo)), f(np.ones_like(lo))))
 
 
-def link_clearance(cell, q_rad: np.ndarray) -> LinkClearance | None:
-    """Clearance of the robot's link capsules to the bed at joint positions (N, 6); None where
-    the robot model has no link radii."""
+def wrist_cut(a: np.ndarray, b: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Ends (..., L, 3) of the links for the tool check: the forearm ends its radius plus the
+    wrist's before the wrist centre (the elbow is kept whole)."""
+    b = b.copy()
+    k = [n for n, (name, *_) in enumerate(LINKS) if name == "forearm"][0]
+    seg = b[..., k, :] - a[..., k, :]
+    length = np.linalg.norm(seg, axis=-1, keepdims=True)
+    cut = r[k] + r[-1]
+    b[..., k, :] = a[..., k, :] + seg * np.clip(1 - cut / np.maximum(length, 1e-12), 0, 1)
+    return b
+
+
+def link_clearance(cell, q_rad: np.ndarray, tool=None) -> LinkClearance | None:
+    """Clearance of the robot's link capsules to the bed at joint positions (N, 6), and with
+    `tool` = (xyz_m (N, 3), quat_wxyz (N, 4), shapes) of the forearm and elbow to the tool's
+    shapes (the wrist link carries the tool and is left out); None where the robot model has no
+    link radii."""
     radii = cell.robot.link_radius_m
     if not radii:
         return None
@@ -71,6 +99,34 @@ def link_clearance(cell, q_rad: np.ndarray) -> LinkClearance | None:
     b = np.stack([p[:, j] for _, _, j, _ in LINKS], axis=1)
     r = np.array([radii[k] for *_, k in LINKS])
     d = segment_slab_distance(a, b, half) - r
+    what = np.full(d.shape, -1, np.int64)
+    if tool is not None:
+        from ..kinematics import quat_to_matrix
+        from .shapes import signed_distance
+        xyz, quat, prims = tool
+        R = quat_to_matrix(np.asarray(quat, float).reshape(-1, 4)).reshape(-1, 3, 3)
+        t = np.asarray(xyz, float).reshape(-1, 3)
+        # link ends in the TCP frame: R^T (p - t); the segments stop short of the wrist centre
+        # by the forearm and wrist radii (the tool turns about the wrist centre: what stays at a
+        # fixed distance from it is the wrist housing, not a collision)
+        b = wrist_cut(a, b, r)
+        at = np.einsum("nji,nlj->nli", R, a - t[:, None])
+        bt = np.einsum("nji,nlj->nli", R, b - t[:, None])
+        arm = [k for k, (name, *_) in enumerate(LINKS) if name in TOOL_LINKS]
+        for s_idx, prim in enumerate(prims):
+            dt = _segment_min(lambda p: signed_distance(prim, (p - prim.position_m)
+                                                        @ prim.rotation),
+                              at[:, arm], bt[:, arm]) - r[arm]
+            closer = dt < d[:, arm]
+            sub = d[:, arm]
+            sub[closer] = dt[closer]
+            d[:, arm] = sub
+            w = what[:, arm]
+            w[closer] = s_idx
+            what[:, arm] = w
     d[~np.isfinite(q).all(axis=1)] = np.inf
     k = np.argmin(d, axis=1)
-    return LinkClearance(distance_m=d[np.arange(len(d)), k], link=k.astype(np.int64))
+    n = np.arange(len(d))
+    names = None if tool is None else [p.name for p in tool[2]]
+    return LinkClearance(distance_m=d[n, k], link=k.astype(np.int64), against=what[n, k],
+                         tool_names=names)

@@ -217,7 +217,7 @@ def test_robot_link_capsules_to_the_bed_match_dense_samples():
     assert len(cell.robot.link_radius_m) == 3
     rng = np.random.default_rng(3)
     q = rng.uniform(cell.robot.lower_rad, cell.robot.upper_rad, (400, 6))
-    got = link_clearance(cell, q).distance_m
+    got = link_clearance(cell, q, cap_m=10.0).distance_m
     F = joint_frames(cell.robot, q)
     T = inv_pose(cell.wobj)
     p = F[:, :, :3, 3] @ T[:3, :3].T + T[:3, 3]
@@ -272,7 +272,7 @@ def test_forearm_against_the_tool_matches_dense_samples():
     rng = np.random.default_rng(5)
     q = rng.uniform(cell.robot.lower_rad, cell.robot.upper_rad, (150, 6))
     xyz, quat = tcp_fk(cell, q)
-    got = link_clearance(cell, q, (xyz, quat, shapes.whole))
+    got = link_clearance(cell, q, (xyz, quat, shapes.whole), cap_m=10.0)
     F = joint_frames(cell.robot, q)
     T = inv_pose(cell.wobj)
     p = F[:, :, :3, 3] @ T[:3, :3].T + T[:3, 3]

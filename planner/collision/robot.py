@@ -5,7 +5,7 @@ under z = 0 of the wobj over its area (the whole plane where the cell gives no a
 and forearm also against the tool's shapes (the wrist against the tool it carries).
 
 The distance from a segment to the slab is convex along the segment, so its minimum is found by a
-vectorised golden-section search (exact to well under a micrometre); less the capsule radius it
+vectorised golden-section search (32 sections: within a micrometre on a 2 m link); less the capsule radius it
 is the clearance (>= -radius: a capsule through the table reads as touching).
 """
 from __future__ import annotations
@@ -47,12 +47,12 @@ def _slab_distance(p: np.ndarray, half_xy: np.ndarray | None) -> np.ndarray:
 
 
 def segment_slab_distance(a: np.ndarray, b: np.ndarray, half_xy: np.ndarray | None,
-                          iterations: int = 60) -> np.ndarray:
+                          iterations: int = 32) -> np.ndarray:
     """min over t in [0, 1] of the slab distance of a + t (b - a), for segments (..., 3)."""
     return _segment_min(lambda p: _slab_distance(p, half_xy), a, b, iterations)
 
 
-def _segment_min(dist, a: np.ndarray, b: np.ndarray, iterations: int = 60) -> np.ndarray:
+def _segment_min(dist, a: np.ndarray, b: np.ndarray, iterations: int = 32) -> np.ndarray:
     """min over t in [0, 1] of dist(a + t (b - a)) for a distance to a convex set (convex along
     the segment), by golden sections."""
     lo = np.zeros(a.shape[:-1])
@@ -82,11 +82,24 @@ def wrist_cut(a: np.ndarray, b: np.ndarray, r: np.ndarray) -> np.ndarray:
     return b
 
 
-def link_clearance(cell, q_rad: np.ndarray, tool=None) -> LinkClearance | None:
+def _point_segment(c: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from points c (..., 3) to segments a-b (..., 3)."""
+    ab = b - a
+    t = np.clip(np.sum((c - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-18),
+                0.0, 1.0)
+    return np.linalg.norm(a + t[..., None] * ab - c, axis=-1)
+
+
+CAP_M = 0.05     # link distances above this are reported as this (nothing that close)
+
+
+def link_clearance(cell, q_rad: np.ndarray, tool=None, cap_m: float = CAP_M
+                   ) -> LinkClearance | None:
     """Clearance of the robot's link capsules to the bed at joint positions (N, 6), and with
-    `tool` = (xyz_m (N, 3), quat_wxyz (N, 4), shapes) of the forearm and elbow to the tool's
+    `tool` = (xyz_m (N, 3), quat_wxyz (N, 4), shapes) of the elbow and forearm to the tool's
     shapes (the wrist link carries the tool and is left out); None where the robot model has no
-    link radii."""
+    link radii. Exact where under cap_m (a cheap lower bound skips the rest: a link's lowest
+    end for the bed, the distance to a shape's bounding sphere for the tool)."""
     radii = cell.robot.link_radius_m
     if not radii:
         return None
@@ -98,7 +111,11 @@ def link_clearance(cell, q_rad: np.ndarray, tool=None) -> LinkClearance | None:
     a = np.stack([p[:, i] for _, i, _, _ in LINKS], axis=1)
     b = np.stack([p[:, j] for _, _, j, _ in LINKS], axis=1)
     r = np.array([radii[k] for *_, k in LINKS])
-    d = segment_slab_distance(a, b, half) - r
+    d = np.full(a.shape[:2], cap_m)
+    near = np.maximum(np.minimum(a[..., 2], b[..., 2]), 0.0) - r < cap_m
+    if near.any():
+        d[near] = np.minimum(segment_slab_distance(a[near], b[near], half)
+                             - r[np.nonzero(near)[1]], cap_m)
     what = np.full(d.shape, -1, np.int64)
     if tool is not None:
         from ..kinematics import quat_to_matrix
@@ -106,27 +123,28 @@ def link_clearance(cell, q_rad: np.ndarray, tool=None) -> LinkClearance | None:
         xyz, quat, prims = tool
         R = quat_to_matrix(np.asarray(quat, float).reshape(-1, 4)).reshape(-1, 3, 3)
         t = np.asarray(xyz, float).reshape(-1, 3)
-        # link ends in the TCP frame: R^T (p - t); the segments stop short of the wrist centre
-        # by the forearm and wrist radii (the tool turns about the wrist centre: what stays at a
+        # link ends in the TCP frame: R^T (p - t); the forearm stops short of the wrist centre
+        # by its and the wrist's radius (the tool turns about the wrist centre: what stays at a
         # fixed distance from it is the wrist housing, not a collision)
-        b = wrist_cut(a, b, r)
+        bc = wrist_cut(a, b, r)
         at = np.einsum("nji,nlj->nli", R, a - t[:, None])
-        bt = np.einsum("nji,nlj->nli", R, b - t[:, None])
-        arm = [k for k, (name, *_) in enumerate(LINKS) if name in TOOL_LINKS]
-        for s_idx, prim in enumerate(prims):
-            dt = _segment_min(lambda p: signed_distance(prim, (p - prim.position_m)
-                                                        @ prim.rotation),
-                              at[:, arm], bt[:, arm]) - r[arm]
-            closer = dt < d[:, arm]
-            sub = d[:, arm]
-            sub[closer] = dt[closer]
-            d[:, arm] = sub
-            w = what[:, arm]
-            w[closer] = s_idx
-            what[:, arm] = w
+        bt = np.einsum("nji,nlj->nli", R, bc - t[:, None])
+        for link in (k for k, (name, *_) in enumerate(LINKS) if name in TOOL_LINKS):
+            for s_idx, prim in enumerate(prims):
+                c, rho = prim.bounding_sphere()
+                rows = np.flatnonzero(_point_segment(c, at[:, link], bt[:, link]) - rho
+                                      - r[link] < d[:, link])
+                if rows.size == 0:
+                    continue
+                dt = _segment_min(lambda x: signed_distance(prim, (x - prim.position_m)
+                                                            @ prim.rotation),
+                                  at[rows, link], bt[rows, link]) - r[link]
+                closer = dt < d[rows, link]
+                d[rows[closer], link] = dt[closer]
+                what[rows[closer], link] = s_idx
     d[~np.isfinite(q).all(axis=1)] = np.inf
     k = np.argmin(d, axis=1)
     n = np.arange(len(d))
     names = None if tool is None else [p.name for p in tool[2]]
-    return LinkClearance(distance_m=d[n, k], link=k.astype(np.int64), against=what[n, k],
-                         tool_names=names)
+    return LinkClearance(distance_m=d[n, k], link=np.where(d[n, k] < cap_m, k, -1),
+                         against=what[n, k], tool_names=names)

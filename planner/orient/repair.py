@@ -42,6 +42,7 @@ class WindowSolver:
         self.fk = fk_tcp
         self.w = weights
         self._cache: dict[tuple[int, int], ca.Function] = {}
+        self.last_status = ""           # IPOPT's return status of the last solve
 
     def _solver(self, n: int, max_iter: int) -> ca.Function:
         key = (n, max_iter)
@@ -106,8 +107,9 @@ class WindowSolver:
         lbg = np.concatenate([np.zeros(3 * n), np.full(n, cos_tilt)])
         ubg = np.concatenate([np.zeros(3 * n), np.full(n, np.inf)])
         r = s(x0=q0c.ravel(), p=p, lbx=lbx.ravel(), ubx=ubx.ravel(), lbg=lbg, ubg=ubg)
-        ok = bool(s.stats().get("success", False))
-        return np.asarray(r["x"]).reshape(n, 6)[:m], ok
+        st = s.stats()
+        self.last_status = str(st.get("return_status", ""))
+        return np.asarray(r["x"]).reshape(n, 6)[:m], bool(st.get("success", False))
 
 
 @dataclass
@@ -130,8 +132,9 @@ class RepairBudget:
     window: int = 200           # points per window at the first try
     overlap: int = 50
     pad: int = 10               # points added on both sides of a stretch of bad points
-    max_iter: int = 100
-    grow: int = 2               # retries of a failed window, each longer with 3x the iterations
+    max_iter: int = 300         # IPOPT iterations at the first try (hard windows need 100-200)
+    grow: int = 2               # retries of a failed window, each longer (3x the iterations
+                                # where the budget ran out)
 
 
 _SOLVERS: dict = {}     # (robot model, TCP in the last joint frame, weights) -> WindowSolver
@@ -237,10 +240,11 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
     g_start = starts[np.searchsorted(starts, np.arange(len(q)), side="right") - 1]
     ends = np.concatenate((starts[1:], [len(q)]))
     g_end = ends[np.searchsorted(starts, np.arange(len(q)), side="right") - 1]
-    todo = [(a, b, 0) for a, b in windows(bad, group, budget.window, budget.overlap, budget.pad)]
+    todo = [(a, b, 0, budget.max_iter)
+            for a, b in windows(bad, group, budget.window, budget.overlap, budget.pad)]
     tried = np.zeros(len(q), bool)
     while todo:
-        a, b, level = todo.pop(0)
+        a, b, level, iters = todo.pop(0)
         qa = np.where(np.isfinite(q[a:b]).all(axis=1)[:, None] & (sl[a:b] >= 0)[:, None],
                       q[a:b], start[a:b])
         if not np.isfinite(qa).all():
@@ -266,7 +270,7 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
         counts.windows += 1
         qn, ok = solver.solve(qa, p_base[a:b], z_base[a:b], ds_w, down, cos_t + 1e-12,
                               lower, upper, pin_first, pin_last,
-                              max_iter=budget.max_iter * 3 ** level)
+                              max_iter=iters)
         new_sl = slack_deg(qn, lim)
         Tn = kin.fk(robot, qn) @ tail_tcp
         pos_err = np.linalg.norm(Tn[:, :3, 3] - p_base[a:b], axis=1).max()
@@ -286,7 +290,10 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
             if b2 - a2 > SIZES[-1]:
                 mid = (a + b) // 2
                 a2, b2 = max(g_start[a], mid - SIZES[-1] // 2), min(g_end[a], mid + SIZES[-1] // 2)
-            todo.insert(0, (a2, b2, level + 1))
+            # more iterations only help a solve that ran out of them; one that IPOPT found
+            # locally infeasible needs the room of the longer window, not a longer search
+            more = 3 if solver.last_status == "Maximum_Iterations_Exceeded" else 1
+            todo.insert(0, (a2, b2, level + 1, iters * more))
     counts.points_tried = int(tried.sum())
     counts.points_fixed = int((infeasible_before & (sl >= 0)).sum())
     counts.points_left = int((sl < 0).sum())

@@ -177,6 +177,9 @@ def _write(plan: RunPlan, found: Found, a: int, b: int, out: RunPlan, first_dup:
         plan.put(np.arange(a, b), out)
 
 
+_MIN_PIECE = 10       # shortest feasible prefix / suffix a split keeps as a run of its own
+
+
 def _prefix(ok: np.ndarray) -> int:
     return int(np.argmin(np.concatenate((ok, [False]))))
 
@@ -215,14 +218,16 @@ def _split_run(cell, opts, lim, xyz_mm, n, plan, found, a, b, first_dup, depth) 
     pre = [_prefix(c.slack >= 0) for c in cands]
     suf = [_prefix((c.slack >= 0)[::-1]) for c in cands]
     X, Y = int(np.argmax(pre)), int(np.argmax(suf))
-    if pre[X] >= 2 and pre[X] >= suf[Y]:
+    # a piece shorter than _MIN_PIECE points is no progress worth a stop in the bead (and would
+    # let the recursion creep along the run a point per level, each level a ladder of NLPs)
+    if pre[X] >= _MIN_PIECE and pre[X] >= suf[Y]:
         c, P = cands[X], pre[X]
         lo = max(1, P - 50)
         k = lo + int(np.argmax(c.slack[lo:P]))       # the roomiest point near the prefix end
         k = min(k, m - 2)
         _write(plan, found, a, a + k + 1, c.take(np.arange(k + 1)), first_dup)
         return _split_run(cell, opts, lim, xyz_mm, n, plan, found, a + k, b, True, depth + 1)
-    if suf[Y] >= 2:
+    if suf[Y] >= _MIN_PIECE:
         c, S = cands[Y], suf[Y]
         lo, hi = max(1, m - S), min(m - 2, m - S + 50)
         if hi < lo:

@@ -74,7 +74,12 @@ def bead_samples(traj: Trajectory, spacing_mm: float = 1.0, height_mm: float | N
     first = np.cumsum(counts) - counts
     k = np.arange(seg_of.size) - first[seg_of] + cont[seg_of]
     frac = k / n_per[seg_of]
-    centre = a[seg_of] + seg[seg_of] * frac[:, None]
+    # the tip rides on top of the bead it lays: the bead's centre line is half a bead height
+    # below the tip along n (a ball centred on the tip would stand half a bead above it and meet
+    # the nozzle's side on the next line)
+    n_hat = traj.normal[rows] / np.maximum(np.linalg.norm(traj.normal[rows], axis=1,
+                                                          keepdims=True), 1e-12)
+    centre = a[seg_of] + seg[seg_of] * frac[:, None] - n_hat[seg_of] * (h / 2 * 1e-3)
     wide = (w[seg_of] - h) > h
     off = np.where(wide, (w[seg_of] - h) / 2 * 1e-3, 0.0)[:, None] * side[seg_of]
     radius = np.where(wide, h / 2, (w[seg_of] + h) / 4) * 1e-3

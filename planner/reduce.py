@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .errors import InputError
-from .timing import _slerp  # the same interpolation as the timing stage's travel
+from .timing import slerp  # the same interpolation as the timing stage's travel
 from .trajectory import Trajectory
 
 
@@ -135,7 +135,7 @@ class _Path:
         dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-30)
         f = np.clip(np.einsum("ij,ij->i", self.xyz[rows] - pa, d) / dd, 0.0, 1.0)
         dist = np.linalg.norm(self.xyz[rows] - (pa + f[:, None] * d), axis=1)
-        ang = _axis_angle(self.quat[rows], _slerp(self.quat[a[owner]], self.quat[b[owner]], f))
+        ang = _axis_angle(self.quat[rows], slerp(self.quat[a[owner]], self.quat[b[owner]], f))
         path = np.maximum.reduceat(dist, start)
         ori = np.maximum.reduceat(ang, start)
         # filament per mm of every replaced segment (rows a+1..b) against the merged move's

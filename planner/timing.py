@@ -1207,8 +1207,10 @@ def _chain_joints(traj: Trajectory, e_rows: np.ndarray, b_rows: np.ndarray, chai
     return chain, np.where(chain, f, 0.0)
 
 
-def _slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Unit quaternions from q0 to q1 (rows) at fraction f, along the shorter arc."""
+def slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Unit quaternions from q0 to q1 (rows) at fraction f, along the shorter arc: how the
+    controller interpolates the orientation of a linear move (the travel legs here, the merge test
+    of planner/reduce.py)."""
     d = np.einsum("ij,ij->i", q0, q1)
     q1 = np.where(d[:, None] < 0, -q1, q1)
     om = np.arccos(np.clip(np.abs(d), 0.0, 1.0))
@@ -1258,7 +1260,7 @@ def _travel_paths(traj: Trajectory, e_rows: np.ndarray, b_rows: np.ndarray, z_tr
     f = (np.arange(pid.size) - off[pid] + 1) / cnt.ravel()[pid]
     tid, piece = pid // 3, pid % 3
     xyz = A.reshape(-1, 3)[pid] + f[:, None] * (B - A).reshape(-1, 3)[pid]
-    quat = _slerp(QA.reshape(-1, 4)[pid], QB.reshape(-1, 4)[pid], f)
+    quat = slerp(QA.reshape(-1, 4)[pid], QB.reshape(-1, 4)[pid], f)
     last = np.cumsum(cnt.sum(axis=1)) - 1            # each travel's final point: the next start
     xyz[last], quat[last] = pb, qtb
     # joints near the joint-space line between the ends (keeps J4/J6 on the same turn)

@@ -140,3 +140,20 @@ def test_move_rate_statistics():
     assert stats["all"]["moves_per_s_max"] == pytest.approx(100.0)
     assert stats["all"]["shortest_move_ms"] == pytest.approx(10.0)
     assert stats["all"]["moves_per_s_p50"] == pytest.approx(50.0)
+
+
+def test_slerp_is_the_public_interpolation_both_stages_use():
+    from planner import reduce as red, timing
+    from planner.kinematics import quat_to_matrix
+    assert red.slerp is timing.slerp
+    ident = np.array([[1.0, 0, 0, 0]])
+    quarter = np.array([[np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]])      # 90 deg about z
+    for q1 in (quarter, -quarter):                  # -q is the same rotation: the short arc
+        q = timing.slerp(ident, q1, np.array([0.5]))
+        x = quat_to_matrix(q[0])[:, 0]
+        assert np.isclose(np.degrees(np.arctan2(x[1], x[0])), 45.0)
+        assert np.isclose(np.linalg.norm(q), 1.0)
+    # the ends are the ends, also for nearly equal orientations (no division by sin 0)
+    near = np.array([[1.0, 1e-9, 0, 0]]) / np.linalg.norm([1.0, 1e-9])
+    for f, want in ((0.0, ident), (1.0, near)):
+        assert np.allclose(timing.slerp(ident, near, np.array([f])), want)

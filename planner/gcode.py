@@ -38,8 +38,11 @@ Choices a user may need to know:
   SET_GCODE_OFFSET Z= / Z_ADJUST= shift the Z of the following moves. G4 dwells are kept in
   Toolpath.dwell_s (seconds after the move before them). With no M82/M83 command anywhere but
   "M83" inside a header comment (a lost newline), E is read as relative, with a warning.
-- Not interpreted: firmware retraction (G10/G11: the travels around them carry no E anyway), tool
-  changes (T, no tool offsets), G2/G3 turn counts (P), G2/G3 outside the XY plane (an error),
+- Firmware retraction: G10 (without P: with P it sets tool offsets or temperatures) and G11 are
+  kept in Toolpath.firmware_retract (+1 a retraction, -1 a prime after the move before them);
+  the firmware's length is not in the file (M207 is not read): planner/retract.py uses the
+  planner's retract length for it.
+- Not interpreted: tool changes (T, no tool offsets), G2/G3 turn counts (P), G2/G3 outside the XY plane (an error),
   exponents in numbers ("X1e5" reads as X1 E5, as Marlin reads it), a ';' inside a '( )' comment
   ends nothing for the code but starts the text used for role comments.
 """
@@ -78,8 +81,9 @@ _WIDE_TURN_DEG = 90.0      # an extrusion move that turns more than this gets a 
 (K_G0, K_G1, K_G2, K_G3, K_HOME, K_SETPOS, K_CONT, K_INCH, K_MM, K_ABS, K_REL,
  K_EABS, K_EREL, K_PLANE_XY, K_PLANE_OTHER, K_BADUNITS, K_DWELL, K_INVTIME, K_PERMIN,
  K_ZOFF_SET, K_ZOFF_ADJ) = range(21)
+K_FW_RETRACT, K_FW_PRIME = 21, 22      # firmware retraction G10 / G11
 _MOTION = (K_G0, K_G1, K_G2, K_G3)
-_PARAM_KINDS = (K_G0, K_G1, K_G2, K_G3, K_HOME, K_SETPOS, K_CONT, K_DWELL)
+_PARAM_KINDS = (K_G0, K_G1, K_G2, K_G3, K_HOME, K_SETPOS, K_CONT, K_DWELL, K_FW_RETRACT)
 
 _COMMANDS: dict[tuple[str, int], int] = {
     ("G", 0): K_G0, ("G", 1): K_G1, ("G", 2): K_G2, ("G", 3): K_G3,
@@ -88,6 +92,7 @@ _COMMANDS: dict[tuple[str, int], int] = {
     ("G", 90): K_ABS, ("G", 91): K_REL, ("M", 82): K_EABS, ("M", 83): K_EREL,
     ("G", 17): K_PLANE_XY, ("G", 18): K_PLANE_OTHER, ("G", 19): K_PLANE_OTHER,
     ("G", 4): K_DWELL, ("G", 93): K_INVTIME, ("G", 94): K_PERMIN,
+    ("G", 10): K_FW_RETRACT, ("G", 11): K_FW_PRIME,
 }
 # the parameter letters we use, in column order: K is the tool vector's third component (I J K
 # on G0/G1), P and S a dwell's time (G4), A..W the rotary axes (5-axis files)
@@ -618,6 +623,11 @@ class _Reader:
         # I J K on a straight move: the tool vector in the part frame (modal, like every word)
         lin = np.isin(kind, (K_G0, K_G1))
         has_ijk = lin & present[:, [CI, CJ, CK]].any(axis=1)
+        # firmware retraction; a G10 with P sets tool offsets or temperatures (RepRapFirmware,
+        # LinuxCNC), not a retraction
+        fw = ((kind == K_FW_RETRACT) & ~present[:, CP]) | (kind == K_FW_PRIME)
+        self.fw_line = line[fw]
+        self.fw_sign = np.where(kind[fw] == K_FW_RETRACT, 1, -1).astype(np.int16)
         dwell = kind == K_DWELL
         self.dwell_line = line[dwell]
         self.dwell_s = np.where(present[dwell, CP], np.nan_to_num(val[dwell, CP]) / 1000.0,
@@ -756,6 +766,12 @@ class _Reader:
             warn.append(f"G4 dwells: {self.dwell_line.size} ({float(self.dwell_s.sum()):.3g} s in "
                         f"all, first at line {int(self.dwell_line[0])}) recorded; the timed plan "
                         f"does not wait for them yet")
+        firmware = None
+        if self.fw_line.size:
+            # the firmware retracts / primes where the last move before it ended
+            at = np.maximum(np.searchsorted(r_line, self.fw_line, side="right") - 1, 0)
+            firmware = np.zeros(r_line.size, np.int16)
+            np.add.at(firmware, at, self.fw_sign)
         warn.extend(self._macro_warnings())
         warn.extend(self.notes)
         if self.machine is not None and not rot_cols:
@@ -767,7 +783,8 @@ class _Reader:
             xyz_mm=r_xyz, e_mm=r_e, feed_mm_s=r_feed, layer=layer,
             role=role.astype(np.int16), extrude=extrude, run=runs_from_extrude(extrude),
             line=r_line.astype(np.int64), source=self.source, dialect=name,
-            warnings=tuple(warn), tool_dir=tool_dir, dwell_s=dwell_s)
+            warnings=tuple(warn), tool_dir=tool_dir, dwell_s=dwell_s,
+            firmware_retract=firmware)
 
     def _macro_warnings(self) -> list[str]:
         if not self.macros:

@@ -24,6 +24,7 @@ from .normals import NormalOptions, Normals, estimate_normals
 from .orient import OrientOptions, OrientReport, plan_orientation
 from .progress import Progress
 from .reduce import ReduceOptions, ReduceReport, reduce_points
+from .retract import ActionReport, add_standstill_actions, stand_rows
 from .timing import TimingLimits, TimingReport, TravelSpec, time_trajectory
 from .toolpath import Toolpath
 from .trajectory import Trajectory
@@ -115,6 +116,7 @@ class PlanResult:
     stage_s: dict = field(default_factory=dict)
     travel_problem: str | None = None   # why a travel between runs cannot be planned
     reduction: ReduceReport | None = None
+    actions: ActionReport | None = None  # the G-code's retract / prime at standstill
     rapid_warnings: list = field(default_factory=list)  # what the RAPID export could not make safe
     collision: CollisionReport | None = None
     clearance: object = None            # collision.Clearance per trajectory row (None: off)
@@ -254,16 +256,20 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     timing = None
     travel_problem = None
     reduction = None
+    actions = None
     if orep.unreachable_count == 0 and crep.unresolved_count == 0:
         t = time.perf_counter()
         traj, reduction = reduce_points(traj, opts.reduce)
         stage_s["reduce"] = time.perf_counter() - t
         t = time.perf_counter()
         limits, travel = timing_setup(cell, opts)
+        firmware_mm = travel.retract_mm         # stands for a G10's length (not in the file)
+        travel = _gcode_retraction(traj, tp, travel)
         try:
             traj, timing = time_trajectory(traj, limits, travel, solver=opts.timing_solver,
                                            progress=bar("timing"))
             traj, timing = _lift_travels(traj, timing, cell, opts, crep, limits, travel)
+            traj, timing, actions = _standstill_actions(traj, tp, timing, travel, firmware_mm)
         except InfeasiblePlan as e:
             # the path is reachable but a move between runs is not: same outcome as unreachable
             # points (exit 3, report, no RAPID), with the reason in the report
@@ -281,6 +287,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     return PlanResult(gcode=Path(gcode), options=opts, toolpath=tp, normals=nr, cell=cell,
                       trajectory=traj, orient=orep, timing=timing, stage_s=stage_s,
                       travel_problem=travel_problem, reduction=reduction, collision=crep,
+                      actions=actions,
                       placement=placement,
                       clearance=clear)
 
@@ -324,6 +331,28 @@ def _lift_travels(traj, timing, cell, opts, crep, limits, travel):
     return traj, timing
 
 
+def _gcode_retraction(traj: Trajectory, tp: Toolpath, travel: TravelSpec) -> TravelSpec:
+    """Where the G-code retracts or primes between runs the robot stands for it (not chained),
+    and those actions replace the timing stage's own retract during the lift."""
+    rows = stand_rows(traj, tp)
+    if not rows.size:
+        return travel
+    return replace(travel, stand_rows=rows, retract_mm=0.0)
+
+
+def _standstill_actions(traj: Trajectory, tp: Toolpath, timing: TimingReport,
+                        travel: TravelSpec, firmware_mm: float):
+    """The G-code's retract / prime as standstill rows; their time is in the cycle time."""
+    traj, rep, new_index = add_standstill_actions(traj, tp, travel.retract_mm_s, firmware_mm)
+    if rep.standstill_s > 0:
+        d = timing.dips
+        dips = replace(d, start_row=new_index[d.start_row], end_row=new_index[d.end_row])
+        t = np.asarray(traj.t_s)
+        timing = replace(timing, cycle_s=float(t[-1] - t[0]), dips=dips,
+                         travel_s=timing.travel_s + rep.standstill_s)
+    return traj, timing, rep
+
+
 def _untimed(traj: Trajectory) -> Trajectory:
     """The extrusion rows of a timed trajectory, as the orientation stage gave them."""
     keep = traj.source_row >= 0
@@ -352,6 +381,8 @@ def rapid_cell(cell: Cell):
                      wobj_mm=tuple(wobj[:3, 3] * 1e3),
                      wobj_quat_wxyz=tuple(kin.matrix_to_quat(wobj)),
                      ao_signal=cell.extruder_ao, do_signal=cell.extruder_do,
+                     retract_do=cell.signals.get("extruder_retract_do", ""),
+                     prime_do=cell.signals.get("extruder_prime_do", ""),
                      ao_scale=float(cell.rapid.get("ao_scale", 1.0)))
 
 
@@ -427,6 +458,8 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
             d["gcode_line"] = int(line[d["start_row"]])
     if res.reduction is not None:
         metrics["reduction"] = res.reduction.summary()
+    if res.actions is not None:
+        metrics["extruder_actions"] = res.actions.summary()
     stage_s = dict(res.stage_s)
     stage_s.update({f"orient.{k}": v for k, v in res.orient.stage_s.items()})
     report = build_report(

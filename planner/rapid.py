@@ -33,7 +33,10 @@ the robot, so after a fly-by point they would fire while the nozzle is still ext
 Each run's last segment carries a second trigger (`\\T2`, or the only one) at distance 0 from
 its end point that sets the output to 0; these constant triggers (`nps_off`, and `nps_on` of
 "do") are defined once at the start of main. Travel rows run with the output at 0 (the timing
-stage's retract / unretract rates on travel rows are not exported).
+stage's retract / unretract rates on travel rows are not exported). Rows that do not move (the
+G-code's retract / prime, planner/retract.py) are a `WaitTime \\InPos` of their planned time at
+standstill, with the analog output at their (negative for a retract) filament rate, or the
+cell's retract / prime digital output high, during it.
 Speeddata: one `nps_vN` per distinct commanded feed of the extrusion rows (mm/s), one for all
 travel rows (their fastest); `\\T` (the time of the whole move) replaces the speeddata, which
 only has to be valid; its orientation speed is raised above the fastest planned reorientation
@@ -74,6 +77,7 @@ import numpy as np
 from .atomic import StagedOutputs
 from .errors import InputError
 from .progress import Progress
+from .retract import standing_rows
 from .trajectory import Trajectory
 
 RAPID_MAX_IDENT = 32
@@ -123,6 +127,11 @@ class RapidCell:
     ao_signal: str = "AO_Extruder"       # controller signals (configured on the controller)
     do_signal: str = "DO_Extruder"
     ao_scale: float = 1.0                # analog value per filament mm/s
+    # digital outputs the extruder retracts / primes on while high ([signals]
+    # extruder_retract_do, extruder_prime_do); "": the analog output carries a negative / positive
+    # rate for the action instead ("ao", "triggspeed"), or the robot only waits ("do", "none")
+    retract_do: str = ""
+    prime_do: str = ""
 
 
 # ---- names -------------------------------------------------------------------------------------
@@ -297,13 +306,17 @@ def render_rapid(stem: str, traj: Trajectory, cell: RapidCell, confdata: np.ndar
         wobj = sanitize_identifier(wobj + "_wobj")
     ao = _check_signal(cell.ao_signal, "analog output") if extruder in ("ao", "triggspeed") else ""
     do = _check_signal(cell.do_signal, "digital output") if extruder == "do" else ""
-    names = {"tool": tool, "wobj": wobj, "ao": ao, "do": do}
+    names = {"tool": tool, "wobj": wobj, "ao": ao, "do": do,
+             "retract": _check_signal(cell.retract_do, "retract output") if cell.retract_do
+             else "",
+             "prime": _check_signal(cell.prime_do, "prime output") if cell.prime_do else ""}
 
     conf = steady_confdata(conf, np.degrees(np.asarray(traj.q_rad, dtype=np.float64)))
     rows, speeds = _render_rows(traj, conf, names, extruder, opts, cartesian_travel,
                                 cell.ao_scale, scale_lag_s, dip_lag_s, ao_step)
     decls = _declarations(cell, tool, wobj, speeds, extruder)
-    off = _extruder_off(extruder, names)
+    off = _extruder_off(extruder, names) + [f"    SetDO {names[k]}, 0;" for k in (
+        "retract", "prime") if names[k] and extruder != "none"]
     triggers = _constant_triggers(extruder, names, scale_lag_s)
     info = [f"! nps: {_comment(stem)}: {M - 1} moves, robot {_comment(cell.robot_name)}",
             f"! extruder {extruder}; times are the planned segment times (\\T)"]
@@ -611,10 +624,15 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     else:
         cart = np.asarray(cartesian_travel, dtype=bool).reshape(M) & ~ext
     cart[0] = False
+    # rows that do not move (the G-code's retract / prime, planner/retract.py) are waits at
+    # standstill with their extruder action, not moves
+    stand = standing_rows(traj)
+    stand[0] = False
+    cart &= ~stand
     linear = ext | cart           # rows written to a robtarget
     linear_idx = np.flatnonzero(linear)
     joint_idx = np.flatnonzero(~linear)
-    joint_idx = joint_idx[joint_idx > 0]
+    joint_idx = joint_idx[(joint_idx > 0) & ~stand[joint_idx]]
 
     if np.any(np.diff(t) <= 0):
         raise ValueError("t_s must be strictly increasing")
@@ -633,11 +651,12 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     v = np.where(np.isfinite(feed) & (feed > 0), feed, mean)
     v = np.clip(np.rint(v), 1, 7000).astype(np.int64)
     # travel rows are sampled at varying speed: one speeddata (their fastest) serves them all
-    travel_rows = ~ext
+    travel_rows = ~ext & ~stand
     travel_rows[0] = False
     if travel_rows.any():
         v[travel_rows] = v[travel_rows].max()
     v[0] = 0
+    v[stand] = v[np.flatnonzero(stand) - 1]        # no speeddata of their own
     if np.unique(v[1:]).size > _MAX_SPEEDDATA:  # two significant digits keep the list short
         mag = 10.0 ** np.floor(np.log10(np.maximum(v, 1)) - 1)
         v = np.where(v >= 100, (np.rint(v / mag) * mag).astype(np.int64), v)
@@ -753,10 +772,50 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     text[0] = (f"    MoveAbsJ [[{d0}],{EAX}], {opts['start_speed']}, fine, {names['tool']};\n")
 
     lines = 1 + n_pre
-    # a part may start only where the robot stands (after a fine row) with the extruder off
-    legal = (~ext | run_start) & np.insert(fine[:-1], 0, False)
+    notes: list[str] = []
+    if stand.any():
+        text[stand], lines[stand], note = _standstill_text(traj, T, T_prec, stand, names,
+                                                           extruder, ao_scale)
+        notes += note
+    # a part may start only where the robot stands (after a fine row) with the extruder off,
+    # not between a run's end and its retract nor between a prime and the bead it is for
+    rate = np.asarray(traj.e_rate_mm_s, dtype=np.float64)
+    primed = np.insert((stand & (rate > 0))[:-1], 0, False)
+    legal = (~ext | run_start) & np.insert(fine[:-1], 0, False) & ~(stand & (rate < 0)) & ~primed
     legal[0] = False
-    return _Rows(text=text, lines=lines, legal_cut=legal, run=run), speeds
+    return _Rows(text=text, lines=lines, legal_cut=legal, run=run, notes=notes), speeds
+
+
+def _standstill_text(traj: Trajectory, T: np.ndarray, T_prec: np.ndarray, stand: np.ndarray,
+                     names: dict, extruder: str, ao_scale: float):
+    """Lines of the rows that do not move: a wait at standstill (`WaitTime \\InPos`, the
+    planned time) with the row's extruder action around it: the retract / prime output high, or
+    the analog output at the row's filament rate (< 0 retracts), set back to 0 after the wait.
+    The move before stands (`fine`), so these run while the robot stands."""
+    idx = np.flatnonzero(stand)
+    rate = np.asarray(traj.e_rate_mm_s, dtype=np.float64)[idx]
+    text = np.empty(idx.size, dtype=object)
+    lines = np.ones(idx.size, dtype=np.int64)
+    notes = []
+    waits = [f"    WaitTime \\InPos, {T[i]:.{int(T_prec[i])}f};\n" for i in idx]
+    bare = 0
+    for k, (i, r) in enumerate(zip(idx, rate)):
+        sig = names["retract"] if r < 0 else names["prime"] if r > 0 else ""
+        if r != 0 and sig and extruder != "none":
+            on, off = f"    SetDO {sig}, 1;\n", f"    SetDO {sig}, 0;\n"
+        elif r != 0 and extruder in ("ao", "triggspeed"):
+            on = f"    SetAO {names['ao']}, {_num(r * ao_scale, 4)};\n"
+            off = f"    SetAO {names['ao']}, 0;\n"
+        else:
+            bare += r != 0 and extruder != "none"
+            on = off = ""
+        text[k] = on + waits[k] + off
+        lines[k] = 1 + 2 * bool(on)
+    if bare:
+        notes.append(f"{bare} retract / prime actions of the G-code are waits without an "
+                     f"extruder action: name extruder_retract_do / extruder_prime_do in the cell's "
+                     f"[signals] for '{extruder}' mode")
+    return text, lines, notes
 
 
 def _smaller_zone(a: str, b: str) -> str:

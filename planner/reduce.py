@@ -312,12 +312,15 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
 
 def move_rate_stats(traj: Trajectory) -> dict:
     """Moves per second of a timed trajectory (one move per row after the first, rate = 1 / its
-    time): p50, p99, max, and the shortest move in ms; the same over extruding moves only."""
+    time): p50, p99, max, and the shortest move in ms; the same over extruding moves only.
+    Rows that do not move (a retract / prime at standstill) are waits, not moves."""
+    from .retract import standing_rows
     t = np.asarray(traj.t_s, float)
     dt = np.diff(t)
     ext = np.asarray(traj.extrude, bool)[1:]
+    moves = ~standing_rows(traj)[1:]
     out = {}
-    for key, sel in (("all", np.ones(dt.size, bool)), ("extruding", ext)):
+    for key, sel in (("all", moves), ("extruding", ext)):
         d = dt[sel]
         if d.size == 0:
             continue

@@ -160,6 +160,9 @@ class TravelSpec:
     # the program starts straight above its first point and ends straight above its last, this
     # high (halved where the IK has no path, down to 5 mm, else skipped); 0 turns it off
     approach_m: float = 50.0e-3
+    # Toolpath rows (sorted) where the robot must stand: a run end the G-code retracts at, a
+    # start point it primes at (planner/retract.py); travels from / to them are not chained
+    stand_rows: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -1751,6 +1754,10 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
     if n_runs > 1:
         rows0, run0, _ = _run_rows(firsts, lasts)
         cand = _chain_candidates(traj, lasts[:-1], firsts[1:] - 1, travel)
+        if travel.stand_rows is not None and travel.stand_rows.size:
+            src = np.asarray(traj.source_row)
+            cand &= ~(np.isin(src[lasts[:-1]], travel.stand_rows)
+                      | np.isin(src[firsts[1:] - 1], travel.stand_rows))
         cand, chain_feed = _chain_joints(traj, lasts[:-1], firsts[1:] - 1, cand, travel, limits)
         if travel.min_move_s > 0:
             hop = np.linalg.norm(traj.xyz_m[firsts[1:] - 1] - traj.xyz_m[lasts[:-1]], axis=1)

@@ -48,6 +48,8 @@ class Toolpath:
     # (5-axis words with a machine file, or I J K); NaN rows: not given; None: a 3-axis file
     tool_dir: np.ndarray | None = None
     dwell_s: np.ndarray | None = None   # (N,) seconds waited (G4) after the move ends; None: none
+    # (N,) int: firmware retractions (G10: +1) minus primes (G11) after the move; None: none
+    firmware_retract: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.xyz_mm.shape[0])

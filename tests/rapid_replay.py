@@ -5,9 +5,13 @@ would run them, and records what the robot and the extruder do.
 What it knows: `ConfL`, `SingArea`, `SetAO` / `SetDO`, `IF CSpeedOverride() <> N THEN ... ENDIF`
 with `TPWrite` and `EXIT`, `TriggIO` (`\\Start`, `\\AOp`, `\\DOp`), `TriggSpeed`, `StartLoad
 \\Dynamic`, `WaitLoad`, `UnLoad`, late-bound calls `%"proc"%`, `MoveL`, `TriggL` (with `\\T2`),
-`MoveAbsJ`, string data (`CONST string`), and a PROC's ERROR section (kept, not run). The robot
+`MoveAbsJ`, `WaitTime \\InPos` (recorded as a step of its own, instr "WaitTime", with the outputs
+during it), string data (`CONST string`), and a PROC's ERROR section (kept, not run). The robot
 stands after a move whose zone is `fine`; any other zone means the next move is blended into it
 while the program runs ahead, so a loader instruction there happens while the robot moves.
+`load_s`: how long loading a part takes; a `WaitLoad` reached earlier than that after its
+`StartLoad` (on the program's clock: the \\T and waits run since) waits the rest, recorded in
+`load_waits`.
 """
 from __future__ import annotations
 
@@ -37,6 +41,7 @@ class Move:
     speed_scale: float        # TriggSpeed scale in force (nan: none)
     confl_on: bool
     module: str
+    signals: dict = field(default_factory=dict)   # every SetDO / SetAO output by name
 
 
 @dataclass
@@ -47,6 +52,8 @@ class Replay:
     io_while_moving: list = field(default_factory=list)     # SetAO / SetDO between fly-by moves
     calls: list = field(default_factory=list)
     error_handlers: dict = field(default_factory=dict)      # proc -> its ERROR lines
+    load_waits: list = field(default_factory=list)          # (session, s waited) at WaitLoad
+    waits_while_moving: list = field(default_factory=list)  # WaitTime after a fly-by move
     exited: bool = False
 
 
@@ -80,14 +87,16 @@ class _Module:
 
 
 def replay(files: dict[str, str], ao_signal: str, do_signal: str = "",
-           speed_override: float = 100.0) -> Replay:
+           speed_override: float = 100.0, load_s: float = 0.0) -> Replay:
     mods = {f: _Module(f, t) for f, t in files.items()}
     entry = next(m for m in mods.values() if "main" in m.procs)
     out = Replay()
     for m in mods.values():
         for p, lines in m.errors.items():
             out.error_handlers[p] = lines
-    st = dict(confl=True, ao=np.nan, do=np.nan, scale=np.nan, standing=True)
+    st = dict(confl=True, ao=np.nan, do=np.nan, scale=np.nan, standing=True, clock=0.0)
+    signals: dict[str, float] = {}
+    load_start: dict[str, float] = {}
     trig: dict[str, tuple] = {}
     sessions: dict[str, str] = {}
     loading: set[str] = set()
@@ -144,7 +153,19 @@ def replay(files: dict[str, str], ao_signal: str, do_signal: str = "",
                 sig, val = [x.strip() for x in ln[6:].rstrip(";").split(",")]
                 if not st["standing"]:
                     out.io_while_moving.append((ln, len(out.moves)))
-                st["ao" if ln.startswith("SetAO") else "do"] = float(val)
+                signals[sig] = float(val)
+                if sig == ao_signal and ln.startswith("SetAO"):
+                    st["ao"] = float(val)
+                elif sig == do_signal and ln.startswith("SetDO"):
+                    st["do"] = float(val)
+            elif ln.startswith("WaitTime "):
+                m = re.match(rf"WaitTime \\InPos, ({_NUM});", ln)
+                if not st["standing"]:
+                    out.waits_while_moving.append(len(out.moves))
+                out.moves.append(Move("WaitTime", None, None, None, None, float(m.group(1)),
+                                      "", st["ao"], st["do"], st["scale"], st["confl"], mod.name,
+                                      dict(signals)))
+                st["clock"] += float(m.group(1))
             elif ln.startswith("TriggIO "):
                 m = re.match(rf"TriggIO (\w+), 0(\\Start)?\\(AOp|DOp):=(\w+), ({_NUM});", ln)
                 trig[m.group(1)] = ("io", m.group(4), float(m.group(5)), bool(m.group(2)))
@@ -155,10 +176,15 @@ def replay(files: dict[str, str], ao_signal: str, do_signal: str = "",
                 m = re.match(r"StartLoad \\Dynamic, (.+), (\w+);", ln)
                 target = module_of(path_value(m.group(1)))
                 sessions[m.group(2)] = target.name
+                load_start[m.group(2)] = st["clock"]
                 loading.add(target.name)
             elif ln.startswith("WaitLoad "):
                 boundary("WaitLoad")
-                name = sessions.pop(ln.split()[1].rstrip(";"))
+                session = ln.split()[1].rstrip(";")
+                name = sessions.pop(session)
+                waited = max(0.0, load_s - (st["clock"] - load_start.pop(session)))
+                out.load_waits.append((session, waited))
+                st["clock"] += waited
                 loading.discard(name)
                 loaded.add(name)
             elif ln.startswith("UnLoad "):
@@ -201,7 +227,9 @@ def replay(files: dict[str, str], ao_signal: str, do_signal: str = "",
             conf = tuple(int(x) for x in g[7:])
             j = None
         out.moves.append(Move(instr, xyz, quat, conf, j, float(t.group(1)) if t else None,
-                              zone, st["ao"], st["do"], st["scale"], st["confl"], mod.name))
+                              zone, st["ao"], st["do"], st["scale"], st["confl"], mod.name,
+                              dict(signals)))
+        st["clock"] += float(t.group(1)) if t else 0.0
         for n in names:
             if not trig[n][3]:
                 fire(n)

@@ -213,6 +213,10 @@ def test_rapid_program_replays_the_trajectory(example_plan):
     ext = t["extrude"] == 1
     planned = np.diff(t["t"])[ext[1:]].sum()
     assert abs(np.nansum(mv.t_s[ext]) - planned) <= 1e-3 * planned
+    # the moves and the waits at standstill (the G-code's retract / prime) take the cycle time
+    waits = mv.instr == "WaitTime"
+    assert waits.sum() > 0 and np.all(mv.zone[np.flatnonzero(waits) - 1] == "fine")
+    assert abs(np.nansum(mv.t_s) - rep["metrics"]["cycle_time_s"]) <= 1e-4
     modules = sorted(p.name for p in example_plan.glob("*.mod"))
     for name in modules:
         assert len((example_plan / name).read_text().splitlines()) <= 20000

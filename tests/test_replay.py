@@ -3,6 +3,7 @@ an interpreter of its own (tests/rapid_replay.py) and check what the robot and e
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -50,9 +51,11 @@ def test_every_bead_has_the_extruder_on_at_the_planned_rate(plan):
     # one value per group of segments within the 1 % step, plus 4-decimal rounding
     assert np.all(np.abs(ao[ext] - want[ext]) <= 0.0101 * want[ext] + 5e-5)
     assert np.all(ao[ext] > 0)
-    travel = ~ext
+    wait = np.array([m.instr == "WaitTime" for m in rp.moves])
+    travel = ~ext & ~wait
     travel[0] = False
     assert np.all(ao[travel] == 0)
+    assert np.array_equal(ao[wait], want[wait])        # the retract / prime rates (next test)
     # a new value where the rate leaves its 1 % band (and at every run start): the issue's
     # program had 99 % of its updates change the value by under 0.1 %
     vals = np.array([float(v) for f in sorted(files) for v in re.findall(
@@ -153,3 +156,72 @@ def test_override_check_and_error_handler_switch_the_extruder_off(plan):
     full = replay(files, ao_signal=ao)
     assert not full.exited and full.messages == []
     assert full.error_handlers["main"] == [f"SetAO {ao}, 0;", "RAISE;"]
+
+
+def _gcode_retractions(path):
+    """(retract, prime) comment lines of the example's slicer after its first extrusion (the
+    start code retracts once before it, and primes that back before the first bead)."""
+    lines = path.read_text().splitlines()
+    first = next(i for i, ln in enumerate(lines) if re.match(r"G1 X\S+ Y\S+ .*E", ln))
+    retract = [ln for ln in lines[first:] if "; retract extruder" in ln]
+    prime = [ln for ln in lines if "; unretract extruder" in ln]
+    return retract, prime
+
+
+def test_gcode_retract_and_prime_run_at_standstill(plan):
+    res, out = plan
+    files, _ = out["ao"]
+    traj = res.trajectory
+    rp = replay(files, ao_signal=res.cell.extruder_ao)
+    retract, prime = _gcode_retractions(EXAMPLE)
+    assert len(retract) == 62 and len(prime) == 62
+    steps = rp.moves
+    waits = [i for i, m in enumerate(steps) if m.instr == "WaitTime"]
+    back = [i for i in waits if steps[i].ao < 0]
+    fwd = [i for i in waits if steps[i].ao > 0]
+    assert len(back) == len(retract) and len(fwd) == len(prime) and len(waits) == 124
+    # 2 mm at the G-code's F2400 (40 mm/s): 50 ms each, filament exact
+    assert np.allclose([steps[i].ao for i in back], -40.0)
+    assert np.allclose([steps[i].t_s for i in waits], 0.05)
+    assert np.isclose(sum(steps[i].ao * steps[i].t_s for i in back), -2.0 * len(retract))
+    assert np.isclose(sum(steps[i].ao * steps[i].t_s for i in fwd), 2.0 * len(prime))
+    # at standstill: every wait follows a fine move, and the extruder is set while standing
+    assert rp.waits_while_moving == [] and rp.io_while_moving == []
+    assert all(steps[i - 1].zone == "fine" for i in waits)
+    ext = np.asarray(traj.extrude, bool)
+    # a retract right after a run's last bead (no chained hop), a prime right before a bead
+    assert all(ext[i - 1] and steps[i - 1].ao > 0 for i in back)
+    assert all(ext[i + 1] and steps[i + 1].ao > 0 for i in fwd)
+    assert all(steps[i + 1].ao == 0 for i in back) and all(steps[i - 1].ao == 0 for i in fwd)
+    # the report says the same, and the plan's clock holds the waits
+    a = res.actions
+    assert (a.retracts, a.primes, a.skipped) == (62, 62, 0)
+    assert np.isclose(a.standstill_s, 124 * 0.05)
+    # with signals named in the cell, they carry the actions instead of the analog output
+    cell = replace(rapid_cell(res.cell), retract_do="DO_Retract", prime_do="DO_Prime")
+    conf = kin.confdata(res.cell.robot, traj.q_rad)
+    sig = replay(render_rapid("dome", traj, cell, conf, max_lines=MAX_LINES), ao_signal=cell.ao_signal)
+    sw = [m for m in sig.moves if m.instr == "WaitTime"]
+    assert sum(m.signals.get("DO_Retract") == 1 for m in sw) == 62
+    assert sum(m.signals.get("DO_Prime") == 1 for m in sw) == 62
+    assert all(m.ao == 0 for m in sw)
+    assert all(m.signals.get("DO_Retract", 0) == 0 and m.signals.get("DO_Prime", 0) == 0
+               for m in sig.moves if m.instr != "WaitTime")
+
+
+def test_retractions_keep_the_robot_standing_and_cost_their_time(plan):
+    """The same example with the retractions taken out of the G-code: no waits, more chained hops,
+    a shorter cycle; the difference is at least the waits' time."""
+    wet, _ = plan
+    text = EXAMPLE.read_text()
+    dry = "\n".join(ln for ln in text.splitlines() if "retract extruder" not in ln)
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "dry.gcode"
+        p.write_text(dry)
+        res = plan_gcode(p, PlanOptions())
+    assert res.actions.retracts == res.actions.primes == 0
+    from planner.retract import standing_rows
+    assert not standing_rows(res.trajectory).any()
+    assert wet.timing.chained_travels < res.timing.chained_travels
+    assert wet.timing.cycle_s - res.timing.cycle_s >= wet.actions.standstill_s

@@ -703,7 +703,9 @@ def test_spin_per_run_orientation_plans_with_safe_reconfigurations():
     rep, out = res.timing, res.trajectory
     assert res.feasible and rep.reconfigured_travels > 0
     lim, spec = timing_setup(res.cell, res.options)
-    trav = np.flatnonzero((out.source_row < 0) & ~out.extrude)
+    from planner.retract import standing_rows
+    # travel rows; the G-code's retract / prime stand at a run's own end / start point
+    trav = np.flatnonzero((out.source_row < 0) & ~out.extrude & ~standing_rows(out))
     knot = np.flatnonzero(out.source_row >= 0)
     prev_k = knot[np.searchsorted(knot, trav) - 1]
     next_k = knot[np.minimum(np.searchsorted(knot, trav), knot.size - 1)]

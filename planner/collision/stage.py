@@ -78,9 +78,12 @@ def tool_shapes(cell, opts: CollisionOptions) -> ToolShapes:
 
 
 def printing_rows(traj: Trajectory) -> np.ndarray:
-    """Rows where the nozzle lays or is about to lay a bead: the tip slice may touch the bead."""
-    p = traj.extrude.copy()
-    p[:-1] |= traj.extrude[1:]
+    """Rows where the nozzle lays or is about to lay a bead: the tip slice may touch the bead.
+    So does a standstill at a bead's end or start (the G-code's retract / prime there)."""
+    from ..retract import standing_rows
+    stand = standing_rows(traj)
+    p = traj.extrude | stand
+    p[:-1] |= traj.extrude[1:] | stand[1:]
     return p
 
 

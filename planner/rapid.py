@@ -104,6 +104,9 @@ TRIG_OFF = "nps_off"       # output 0 at the end of a run's last segment
 LOAD_DIR = "nps_dir"
 LOAD_SESSIONS = ("nps_load1", "nps_load2")
 _PART_HEADER_LINES = 6   # MODULE, 2 comments, PROC, ENDPROC, ENDMODULE
+# a part shorter than this may not give the controller time to load the next one (a 20,000-line
+# module is read in well under this on a controller's flash disk; the replay test models it)
+MIN_PRELOAD_S = 5.0
 _ORI_SAME_RAD = math.radians(0.05)  # travel rows turning less than this count as Cartesian
 _MAX_SPEEDDATA = 64
 _V_ORI_DEG_S = 500        # orientation speed of the predefined speeddata
@@ -339,6 +342,15 @@ def render_rapid(stem: str, traj: Trajectory, cell: RapidCell, confdata: np.ndar
 
     load_path = _load_path(load_dir)
     bounds, over = _plan_parts(rows, max_lines - _PART_HEADER_LINES)
+    # part k + 1 loads while part k runs (StartLoad \\Dynamic at its start); WaitLoad at the
+    # boundary waits only for what is left of the load, at a standstill not in the cycle time
+    t_plan = np.asarray(traj.t_s, dtype=np.float64)
+    part_s = t_plan[bounds[1:] - 1] - t_plan[np.maximum(bounds[:-1] - 1, 0)]
+    for k in np.flatnonzero(part_s[:-1] < MIN_PRELOAD_S):
+        rows.notes.append(
+            f"part {k + 2} loads while part {k + 1} runs, which takes only {part_s[k]:.1f} s "
+            f"(under {MIN_PRELOAD_S:g} s): WaitLoad may keep the robot standing there longer "
+            f"than planned")
     for k, n in over:
         a, b = int(bounds[k]), int(bounds[k + 1])
         rows.notes.append(

@@ -52,7 +52,7 @@ class Replay:
     io_while_moving: list = field(default_factory=list)     # SetAO / SetDO between fly-by moves
     calls: list = field(default_factory=list)
     error_handlers: dict = field(default_factory=dict)      # proc -> its ERROR lines
-    load_waits: list = field(default_factory=list)          # (session, s waited) at WaitLoad
+    load_waits: list = field(default_factory=list)  # (session, s waited, moves before) per WaitLoad
     waits_while_moving: list = field(default_factory=list)  # WaitTime after a fly-by move
     exited: bool = False
 
@@ -183,7 +183,7 @@ def replay(files: dict[str, str], ao_signal: str, do_signal: str = "",
                 session = ln.split()[1].rstrip(";")
                 name = sessions.pop(session)
                 waited = max(0.0, load_s - (st["clock"] - load_start.pop(session)))
-                out.load_waits.append((session, waited))
+                out.load_waits.append((session, waited, len(out.moves)))
                 st["clock"] += waited
                 loading.discard(name)
                 loaded.add(name)

@@ -95,6 +95,20 @@ def test_no_module_boundary_while_the_robot_moves(plan):
     assert rs.moving_boundaries == []
     assert any("runs longer than a module" in n for n in small_notes)
     assert any(t.count("\n") > 700 for t in small.values())
+    # part boundaries cost no wait: each part loads while the one before runs (every part of
+    # the example runs longer than MIN_PRELOAD_S); only the first load, before the first move,
+    # waits. Parts shorter than that are named in the notes, and there the replay waits
+    from planner.rapid import MIN_PRELOAD_S
+    for prog, prog_notes in ((files, notes), (small, small_notes)):
+        waits = replay(prog, ao_signal=res.cell.extruder_ao, load_s=MIN_PRELOAD_S).load_waits
+        assert waits[0][1:] == (MIN_PRELOAD_S, 0)
+        assert all(w == 0 for _, w, _ in waits[1:])
+        assert not any("loads while part" in n for n in prog_notes)
+    tiny_notes: list[str] = []
+    tiny = render_rapid("dome", traj, rapid_cell(res.cell), conf, max_lines=300, notes=tiny_notes)
+    waits = replay(tiny, ao_signal=res.cell.extruder_ao, load_s=MIN_PRELOAD_S).load_waits
+    late = [k + 1 for k, (_, w, _) in enumerate(waits) if w > 0][1:]   # part numbers
+    assert late and sorted(int(n.split()[1]) for n in tiny_notes if "loads while part" in n) == late
     # and the replay sees a boundary reached on the fly (a part ending in a fly-by move)
     first = sorted(f for f in files if not f.endswith("_main.mod"))[0]
     head, _, tail = files[first].rpartition(", fine, ")

@@ -2,8 +2,9 @@
 
     /work/venv/bin/python experiments/bench_rapid.py [--points 1000000] [--max-lines 20000]
 
-Prints seconds for rendering and for writing per extruder mode, the number of modules and
-lines, and MB written. Reading back (planner.rapid_read) is pure Python and much slower, so
+Prints seconds (wall clock, and CPU time of this process in brackets: on a shared machine the
+wall clock also counts other jobs) for the reduction, for rendering and for writing per extruder
+mode, the number of modules and lines, and MB written. Reading back (planner.rapid_read) is pure Python and much slower, so
 only the first few part modules are parsed as a check.
 """
 from __future__ import annotations
@@ -41,15 +42,16 @@ def main() -> None:
     print(f"synthetic trajectory: {len(traj):,} rows ({n_runs} runs) in "
           f"{time.perf_counter() - t0:.2f} s")
     # point reduction (planner/reduce.py) on the same rows: the stage before timing
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     reduced, rep = reduce_points(traj)
     print(f"reduce: {rep.targets_before:,} -> {rep.targets_after:,} targets in "
-          f"{time.perf_counter() - t0:.2f} s (max deviation {rep.max_path_dev_mm:.4f} mm, "
-          f"{rep.max_orient_dev_deg:.3f} deg)")
+          f"{time.perf_counter() - t0:.2f} s ({time.process_time() - c0:.2f} s CPU) (max "
+          f"deviation {rep.max_path_dev_mm:.4f} mm, {rep.max_orient_dev_deg:.3f} deg)")
     for mode in args.modes.split(","):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         files = render_rapid("bench", traj, CELL, conf, max_lines=args.max_lines, extruder=mode)
         t_render = time.perf_counter() - t0
+        c_render = time.process_time() - c0
         lines = sum(t.count("\n") for t in files.values())
         mb = sum(len(t) for t in files.values()) / 1e6
         with tempfile.TemporaryDirectory(prefix="nps_bench_rapid_") as tmp:
@@ -61,7 +63,8 @@ def main() -> None:
         for name in sample:
             parse_module(files[name], name)
         t_parse = time.perf_counter() - t0
-        print(f"{mode:>10}: render {t_render:.2f} s, render+write {t_write:.2f} s, "
+        print(f"{mode:>10}: render {t_render:.2f} s ({c_render:.2f} s CPU), render+write "
+              f"{t_write:.2f} s, "
               f"{len(files)} modules, {lines:,} lines, {mb:.0f} MB; "
               f"parsed {len(sample)} modules in {t_parse:.2f} s")
 

@@ -56,11 +56,19 @@ def hops_over_beads(traj, radius_mm: float, bead_mm: float = 0.1, step_mm: float
     return n
 
 
+# the 5-axis samples and the machine their rotary words are for (README: "Five-axis G-code")
+MACHINES = {"open5x_propeller_UV.gcode": "open5x", "s4_pi_side_paint_BC_G93.gcode": "s4_core_r_theta"}
+
+
 def _plan(f: Path, opts: PlanOptions):
+    tag = ""
+    if f.name in MACHINES:
+        opts = replace(opts, machine=MACHINES[f.name])
+        tag = f" (--machine {MACHINES[f.name]})"
     try:
-        return plan_gcode(f, opts), ""
+        return plan_gcode(f, opts), tag
     except InputError:  # the quirks file: planned repaired, as in sample_files.py
-        return plan_gcode(f, replace(opts, fix_z_drops=True)), " (--fix-z-drops)"
+        return plan_gcode(f, replace(opts, fix_z_drops=True)), tag + " (--fix-z-drops)"
 
 
 def main() -> None:

@@ -166,9 +166,13 @@ def timing_setup(cell: Cell, opts: PlanOptions = PlanOptions()) -> tuple[TimingL
     # travel samples no closer than the shortest move at the travel speed cap
     min_move_s = opts.reduce.min_move_ms * 1e-3 if opts.reduce.enabled else 0.0
     step_m = max(TravelSpec.travel_step_m, TravelSpec.travel_speed_m_s * min_move_s)
+    # ... and no closer in tool turn than the wrist (axes 4, 5) turns in that time: a turn on
+    # the spot sampled every 3 deg took 15-19 ms a sample
+    wrist_deg_s = float(np.degrees(np.max(limits.vel_rad_s[3:5]))) * limits.vel_scale
+    step_deg = max(TravelSpec.travel_step_deg, wrist_deg_s * min_move_s)
     travel = TravelSpec(ik=lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
                         fk=lambda q: tcp_fk(cell, q), clearance_m=opts.lift_mm * 1e-3,
-                        travel_step_m=step_m, min_move_s=min_move_s)
+                        travel_step_m=step_m, travel_step_deg=step_deg, min_move_s=min_move_s)
     return limits, travel
 
 
@@ -269,6 +273,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
             traj, timing = time_trajectory(traj, limits, travel, solver=opts.timing_solver,
                                            progress=bar("timing"))
             traj, timing = _lift_travels(traj, timing, cell, opts, crep, limits, travel)
+            traj, timing = _thin_travel(traj, timing, travel)
             traj, timing, actions = _standstill_actions(traj, tp, timing, travel, firmware_mm)
         except InfeasiblePlan as e:
             # the path is reachable but a move between runs is not: same outcome as unreachable
@@ -338,6 +343,15 @@ def _gcode_retraction(traj: Trajectory, tp: Toolpath, travel: TravelSpec) -> Tra
     if not rows.size:
         return travel
     return replace(travel, stand_rows=rows, retract_mm=0.0)
+
+
+def _thin_travel(traj: Trajectory, timing: TimingReport, travel: TravelSpec):
+    """Travel samples no closer in time than the shortest move (planner/reduce.py)."""
+    from .reduce import thin_travel
+    traj, kept = thin_travel(traj, travel.min_move_s)
+    d = timing.dips       # its rows are run rows, which all stay
+    return traj, replace(timing, dips=replace(d, start_row=np.searchsorted(kept, d.start_row),
+                                              end_row=np.searchsorted(kept, d.end_row)))
 
 
 def _standstill_actions(traj: Trajectory, tp: Toolpath, timing: TimingReport,

@@ -11,7 +11,8 @@ number of passes grows with the logarithm of the longest merge):
    interpolates along that move (slerp by the fraction of the move) within `orient_tol_deg` of
    each dropped point's (the spin about the round nozzle does not shape the bead),
    and every dropped segment's filament per mm within `rate_tol` of the merged move's (which
-   carries the run's filament exactly). Feeds must agree within `rate_tol` too.
+   carries the run's filament exactly; segments shorter than `path_tol_mm` are exempt: their
+   filament lands less than the tolerance away). Feeds must agree within `rate_tol` too.
 2. no move shorter than `min_move_s` at its feed, except a move that touches a run's end (its
    start point or last target, which are never dropped): of a short move's two interior end
    points the one whose removal deviates less is dropped. This step may exceed the tolerance
@@ -34,7 +35,7 @@ from .timing import slerp  # the same interpolation as the timing stage's travel
 from .trajectory import Trajectory
 
 
-_MIN_FEED_FRACTION = 0.05  # slowed moves keep at least this much of the feed ...
+_MIN_FEED_FRACTION = 0.01  # slowed moves keep at least this much of the feed ...
 _MIN_FEED_M_S = 2e-3        # ... and 2 mm/s
 E_RESOLUTION_MM = 1e-5      # filament a G-code's E rounding may move between two segments
 
@@ -110,7 +111,8 @@ def _axis_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
 class _Path:
     """Arrays of the input rows the deviation tests read."""
 
-    def __init__(self, traj: Trajectory):
+    def __init__(self, traj: Trajectory, short_m: float = 0.0):
+        self.short_m = short_m      # segments shorter than this carry any filament per mm
         self.xyz = np.asarray(traj.xyz_m, float)
         q = np.asarray(traj.quat_wxyz, float)
         self.quat = q / np.linalg.norm(q, axis=1, keepdims=True)
@@ -149,6 +151,10 @@ class _Path:
         excess = np.maximum(np.abs(e - merged[seg_owner]) * self.seg[seg_rows] - E_RESOLUTION_MM,
                             0.0)
         rel = excess / np.maximum(m_s * self.seg[seg_rows], 1e-15)
+        # nor does the filament per mm of a segment shorter than the path tolerance (slicers
+        # write 0.005 mm steps with 8 % more per mm than their neighbours): merged, its filament
+        # lands less than its own length away
+        rel = np.where(self.seg[seg_rows] < self.short_m, 0.0, rel)
         rate = np.maximum.reduceat(rel, seg_start)
         fmax = np.maximum.reduceat(self.feed[seg_rows], seg_start)
         fmin = np.minimum.reduceat(self.feed[seg_rows], seg_start)
@@ -263,7 +269,7 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
     M = len(traj)
     ext = np.asarray(traj.extrude, bool)
     keep = np.ones(M, bool)
-    p = _Path(traj)
+    p = _Path(traj, short_m=opts.path_tol_mm * 1e-3)
     interior = _interior(traj) if opts.enabled else np.zeros(M, bool)
     mp, mo, mr = _tolerance_passes(p, keep, interior, opts)
     n_tol = int(M - keep.sum())
@@ -292,7 +298,7 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
     if opts.enabled and opts.min_move_ms > 0:
         length = np.zeros(idx.size)
         length[1:] = np.linalg.norm(np.diff(fields["xyz_m"], axis=0), axis=1)
-        # not below 5 % of the feed or 2 mm/s: a move that short (a few um left at a run end)
+        # not below 1 % of the feed or 2 mm/s: a move that short (a few um left at a run end)
         # stays short rather than bring the robot to a crawl inside a bead
         floor = np.minimum(np.maximum(_MIN_FEED_FRACTION * fields["feed_m_s"], _MIN_FEED_M_S),
                            fields["feed_m_s"])
@@ -331,3 +337,67 @@ def move_rate_stats(traj: Trajectory) -> dict:
                     "moves_per_s_max": round(float(rate.max()), 3),
                     "shortest_move_ms": round(float(d.min()) * 1e3, 4)}
     return out
+
+
+TRAVEL_JOINT_TOL_RAD = np.radians(0.01)   # a dropped travel row's joints off the interpolation
+
+
+def thin_travel(traj: Trajectory, min_move_s: float,
+                joint_tol_rad: float = TRAVEL_JOINT_TOL_RAD) -> tuple[Trajectory, np.ndarray]:
+    """A timed trajectory with travel samples dropped so that the travel moves last at least
+    `min_move_s`: the timing stage samples its travel legs by path length and tool turn, and a
+    fast joint-space reconfiguration at 400 mm/s of TCP speed gets a row every 9 ms. Only rows
+    inside a travel leg (non-extruding, inserted by the planner, the robot moving) go; of each
+    stretch between two kept rows the first row at least `min_move_s` after the last kept one
+    stays (a row too close to the stretch's end goes instead), and a dropped row whose joints
+    are more than `joint_tol_rad` off the straight joint interpolation between its kept
+    neighbours (by time) is kept again. Kept rows keep their times, so the timing stays exact
+    where the controller is given targets. Returns the trajectory and the kept old rows."""
+    M = len(traj)
+    if min_move_s <= 0 or M < 3 or not traj.timed:
+        return traj, np.arange(M)
+    t = np.asarray(traj.t_s, float)
+    q = np.asarray(traj.q_rad, float)
+    cand = (~np.asarray(traj.extrude, bool) & (np.asarray(traj.source_row) < 0)
+            & (np.asarray(traj.v_m_s, float) > 1e-6))
+    cand[0] = cand[-1] = False
+    if not cand.any():
+        return traj, np.arange(M)
+    # next kept row from every row: the first row of its stretch (or the stretch's end) at
+    # least min_move_s later; a stretch ends at the next row that is not a candidate
+    fixed = np.flatnonzero(~cand)
+    end = fixed[np.searchsorted(fixed, np.arange(M), side="right").clip(max=fixed.size - 1)]
+    nxt = np.minimum(np.searchsorted(t, t + min_move_s * (1 - 1e-9), side="left"), end)
+    keep = ~cand
+    front = fixed[:-1][cand[fixed[:-1] + 1]]          # anchors that start a stretch
+    while front.size:
+        front = nxt[front]
+        front = front[cand[front]]
+        keep[front] = True
+    # the last kept row of a stretch too close to its end goes (the move before it then lasts
+    # longer than the minimum)
+    k_idx = np.flatnonzero(keep)
+    nk = np.append(k_idx[1:], M - 1)
+    late = cand[k_idx] & (t[nk] - t[k_idx] < min_move_s) & ~cand[nk]
+    keep[k_idx[late]] = False
+    for _ in range(20):
+        k_idx = np.flatnonzero(keep)
+        drop = np.flatnonzero(~keep)
+        if drop.size == 0:
+            break
+        b = k_idx[np.searchsorted(k_idx, drop)]
+        a = k_idx[np.searchsorted(k_idx, drop) - 1]
+        f = (t[drop] - t[a]) / (t[b] - t[a])
+        dev = np.abs(q[drop] - (q[a] + f[:, None] * (q[b] - q[a]))).max(axis=1)
+        bad = dev > joint_tol_rad
+        if not bad.any():
+            break
+        keep[drop[bad]] = True
+    idx = np.flatnonzero(keep)
+    if idx.size == M:
+        return traj, idx
+    fields = {name: np.asarray(getattr(traj, name))[idx] for name in (
+        "xyz_m", "quat_wxyz", "normal", "tilt_deg", "q_rad", "extrude", "layer", "run",
+        "feed_m_s", "e_per_m", "source_row", "branch", "unreachable", "t_s", "v_m_s",
+        "e_rate_mm_s")}
+    return replace(traj, **fields), idx

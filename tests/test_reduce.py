@@ -157,3 +157,76 @@ def test_slerp_is_the_public_interpolation_both_stages_use():
     near = np.array([[1.0, 1e-9, 0, 0]]) / np.linalg.norm([1.0, 1e-9])
     for f, want in ((0.0, ident), (1.0, near)):
         assert np.allclose(timing.slerp(ident, near, np.array([f])), want)
+
+
+def test_a_step_shorter_than_the_tolerance_merges_whatever_its_filament_per_mm():
+    """Slicers write 0.003-0.006 mm steps whose E (5 decimals) gives 8 % more per mm than the
+    line they belong to: merged, their filament lands less than their own length away."""
+    x = np.array([0.0, 0.004, 0.004006, 0.004009, 0.007])
+    line = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    e = np.array([33.0, 33.0, 33.0 * 1.08, 33.0 * 1.08, 33.0])
+    tr = _traj([line], e_rates=[e])
+    out, rep = reduce_points(tr, ReduceOptions(min_move_ms=0))
+    assert len(out) == 2 and np.allclose(_filament(out), _filament(tr), rtol=1e-12)
+    # a step as long as the tolerance with that difference still stops the merge
+    x2 = np.array([0.0, 0.004, 0.00403, 0.00406, 0.007])
+    line2 = np.stack([x2, np.zeros_like(x2), np.zeros_like(x2)], 1)
+    out2, _ = reduce_points(_traj([line2], e_rates=[e]), ReduceOptions(min_move_ms=0))
+    assert len(out2) > 2
+
+
+def _travel_leg(q_of_t, dt=0.009, n=60):
+    """A timed run of 3 rows, a travel leg of n rows dt apart (joints q_of_t(t)), a run."""
+    from planner.trajectory import Trajectory
+    t = np.arange(n + 6) * dt
+    M = t.size
+    q = np.array([q_of_t(ti) for ti in t])
+    ext = np.zeros(M, bool)
+    ext[1:3] = ext[-2:] = True
+    src = np.where(ext, np.arange(M), -1)
+    src[0], src[-3] = 0, M - 3
+    v = np.full(M, 0.3)
+    v[[0, 2, M - 3, M - 1]] = 0.0      # the robot stands at the run ends and the start point
+    xyz = np.stack([t * 0.3, np.zeros(M), np.zeros(M)], 1)
+    return Trajectory(xyz_m=xyz, quat_wxyz=np.tile(DOWN, (M, 1)), normal=np.tile([0, 0, 1.0], (M, 1)),
+                      tilt_deg=np.zeros(M), q_rad=q, extrude=ext, layer=np.zeros(M, np.int32),
+                      run=np.where(ext, 0, -1).astype(np.int32), feed_m_s=np.full(M, 0.3),
+                      e_per_m=np.where(ext, 33.0, 0.0), source_row=src, branch=np.zeros(M, np.int8),
+                      unreachable=np.zeros(M, np.int8), t_s=t, v_m_s=v,
+                      e_rate_mm_s=np.where(ext, 10.0, 0.0))
+
+
+def test_travel_samples_are_thinned_to_the_shortest_move_where_the_joints_allow():
+    from planner.reduce import TRAVEL_JOINT_TOL_RAD, thin_travel
+    straight = _travel_leg(lambda t: np.full(6, 0.1) + 2.0 * t)        # a line in joint space
+    out, kept = thin_travel(straight, 0.02)
+    dt = np.diff(out.t_s)
+    travel = (out.source_row[1:] < 0) | (out.source_row[:-1] < 0)
+    assert len(out) < len(straight) / 2
+    assert dt[travel].min() >= 0.02 - 1e-12
+    # kept rows keep their times; run rows and the rows where the robot stands all stay
+    assert np.array_equal(out.t_s, straight.t_s[kept])
+    stays = (straight.source_row >= 0) | (straight.v_m_s == 0)
+    assert np.all(np.isin(np.flatnonzero(stays), kept))
+    # a curved joint path: every dropped row stays within the tolerance of the straight joint
+    # interpolation between its kept neighbours (by time), so some short moves remain
+    curved = _travel_leg(lambda t: np.full(6, 0.1) + 40.0 * t ** 2)
+    out2, kept2 = thin_travel(curved, 0.02)
+    t, q = curved.t_s, curved.q_rad
+    for j in np.setdiff1d(np.arange(len(curved)), kept2):
+        a, b = kept2[kept2 < j].max(), kept2[kept2 > j].min()
+        f = (t[j] - t[a]) / (t[b] - t[a])
+        assert np.abs(q[j] - q[a] - f * (q[b] - q[a])).max() <= TRAVEL_JOINT_TOL_RAD + 1e-15
+    assert len(kept2) > len(kept)
+    assert thin_travel(straight, 0.0)[0] is straight
+
+
+def test_travel_samples_turn_no_more_than_the_wrist_in_the_shortest_move():
+    from planner.cell import load_cell
+    from planner.pipeline import PlanOptions, timing_setup
+    cell = load_cell(None)
+    _, travel = timing_setup(cell, PlanOptions())
+    wrist = np.degrees(cell.robot.vel_rad_s[3:5]).max() * cell.vel_scale
+    assert travel.travel_step_deg == pytest.approx(max(3.0, wrist * 0.02))
+    _, off = timing_setup(cell, PlanOptions(reduce=ReduceOptions(enabled=False)))
+    assert off.travel_step_deg == 3.0 and off.min_move_s == 0.0

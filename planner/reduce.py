@@ -35,8 +35,7 @@ from .timing import slerp  # the same interpolation as the timing stage's travel
 from .trajectory import Trajectory
 
 
-_MIN_FEED_FRACTION = 0.01  # slowed moves keep at least this much of the feed ...
-_MIN_FEED_M_S = 2e-3        # ... and 2 mm/s
+_MIN_FEED_M_S = 2e-3        # slowed moves keep at least 2 mm/s
 E_RESOLUTION_MM = 1e-5      # filament a G-code's E rounding may move between two segments
 
 
@@ -298,10 +297,10 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
     if opts.enabled and opts.min_move_ms > 0:
         length = np.zeros(idx.size)
         length[1:] = np.linalg.norm(np.diff(fields["xyz_m"], axis=0), axis=1)
-        # not below 1 % of the feed or 2 mm/s: a move that short (a few um left at a run end)
-        # stays short rather than bring the robot to a crawl inside a bead
-        floor = np.minimum(np.maximum(_MIN_FEED_FRACTION * fields["feed_m_s"], _MIN_FEED_M_S),
-                           fields["feed_m_s"])
+        # not below 2 mm/s: a move that short (a few um left at a run end) stays short rather
+        # than bring the robot to a crawl inside a bead. No floor relative to the feed: a
+        # G93 file asks for 2 m/s beads on 0.4 mm moves, which 20 ms brings to 20 mm/s
+        floor = np.minimum(_MIN_FEED_M_S, fields["feed_m_s"])
         cap = np.maximum(length / (opts.min_move_ms * 1e-3), floor)
         slow = fields["extrude"] & (cap < fields["feed_m_s"]) & (length > 0)
         slow[0] = False

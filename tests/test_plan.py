@@ -185,7 +185,8 @@ def test_rapid_program_replays_the_trajectory(example_plan):
     """Read the written program back, run it, and compare every move with PART_traj.csv."""
     from planner.rapid_read import read_program
     rep = json.loads((example_plan / "dome_square_report.json").read_text())
-    reading = read_program(example_plan, signals=("AO_ExtruderSpeed", "DO_ExtruderOn"))
+    reading = read_program(example_plan, signals=("AO_ExtruderSpeed", "DO_ExtruderOn"),
+                           ao_signal="AO_ExtruderSpeed")
     assert reading.problems == []
     mv = reading.moves
     t = _traj(example_plan / "dome_square_traj.csv")
@@ -217,6 +218,10 @@ def test_rapid_program_replays_the_trajectory(example_plan):
     waits = mv.instr == "WaitTime"
     assert waits.sum() > 0 and np.all(mv.zone[np.flatnonzero(waits) - 1] == "fine")
     assert abs(np.nansum(mv.t_s) - rep["metrics"]["cycle_time_s"]) <= 1e-4
+    acts = rep["metrics"]["extruder_actions"]
+    assert acts["retracts"] == int((mv.ao[waits] < 0).sum()) > 0
+    assert acts["primes"] == int((mv.ao[waits] > 0).sum()) > 0
+    assert abs(acts["standstill_s"] - mv.t_s[waits].sum()) <= 1e-4
     modules = sorted(p.name for p in example_plan.glob("*.mod"))
     for name in modules:
         assert len((example_plan / name).read_text().splitlines()) <= 20000

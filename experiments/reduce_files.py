@@ -81,13 +81,14 @@ def main() -> None:
         raise SystemExit(f"no G-code under {a.data}")
     print("| file | targets before / after | moves/s p50 / p99 / max (before p99) | shortest move ms "
           "| max deviation mm / deg | short moves slowed | modules | cycle s before -> after | "
-          "change | hops over beads 0.25 / 0.45 mm | RAPID warnings |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "change | hops over beads 0.25 / 0.45 mm | retracts / primes at standstill (s) | "
+          "RAPID warnings |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for f in files:
         base, tag = _plan(f, PlanOptions(reduce=ReduceOptions(enabled=False)))
         res, _ = _plan(f, PlanOptions())
         if res.timing is None or base.timing is None:
-            print(f"| {f.relative_to(a.data)}{tag} | infeasible |" + " |" * 9)
+            print(f"| {f.relative_to(a.data)}{tag} | infeasible |" + " |" * 10)
             continue
         rep = res.reduction
         mv = move_rate_stats(res.trajectory)["all"]
@@ -105,7 +106,9 @@ def main() -> None:
               f"{mv['shortest_move_ms']:.1f} | {rep.max_path_dev_mm:.4f} / "
               f"{rep.max_orient_dev_deg:.3f} | {rep.short_moves_slowed:,} | {modules} | "
               f"{c0:.1f} -> {c1:.1f} | {100 * (c1 / c0 - 1):+.2f} % | "
-              f"{hops_over_beads(traj, 0.25)} / {hops_over_beads(traj, 0.45)} | {len(notes)} |",
+              f"{hops_over_beads(traj, 0.25)} / {hops_over_beads(traj, 0.45)} | "
+              f"{res.actions.retracts:,} / {res.actions.primes:,} ({res.actions.standstill_s:.1f}) | "
+              f"{len(notes)} |",
               flush=True)
 
 

@@ -1478,7 +1478,7 @@ def _lift_leg(p: np.ndarray, quat: np.ndarray, qn: np.ndarray, zs: float, up: bo
     xyz = np.tile(p, (n, 1))
     xyz[:, 2] = p[2] + (zs - p[2]) * h
     quats = (np.tile(quat, (n, 1)) if quat_top is None
-             else _slerp(np.tile(quat, (n, 1)), np.tile(quat_top, (n, 1)), h))
+             else slerp(np.tile(quat, (n, 1)), np.tile(quat_top, (n, 1)), h))
     q = np.asarray(spec.ik(xyz, quats, np.tile(qn, (n, 1))), float)
     seq = np.vstack((qn, q)) if up else np.vstack((q, qn))
     if not np.all(np.isfinite(q)) or np.abs(np.diff(seq, axis=0)).max() > spec.travel_max_dq_rad:

@@ -217,7 +217,11 @@ def test_a_run_longer_than_the_limit_is_kept_whole_and_reported():
     traj, conf = helix_trajectory(run_lengths=[120, 2500, 80], seed=3)
     notes: list[str] = []
     files = render_rapid("long", traj, CELL, conf, max_lines=1000, notes=notes)
-    assert len(notes) == 1 and "run 1 runs longer than a module" in notes[0]
+    long = [n for n in notes if "runs longer than a module" in n]
+    assert len(long) == 1 and "run 1 runs longer than a module" in long[0]
+    # the other note: this synthetic part 1 runs 3.3 s, too short to be sure part 2 is loaded
+    assert [n for n in notes if n not in long] == [
+        n for n in notes if n.startswith("part 2 loads while part 1 runs")]
     sizes = {f: t.count("\n") for f, t in files.items()}
     assert sum(n > 1000 for n in sizes.values()) == 1
     rd = _read(files)

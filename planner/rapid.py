@@ -626,20 +626,25 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     run_end = ext & ~(nxt_ext & same_run_next)
     at_rest = np.asarray(traj.v_m_s, dtype=float) <= _REST_M_S
 
+    # rows that do not move (the G-code's retract / prime, planner/retract.py) are waits at
+    # standstill with their extruder action, not moves; they stand at a run's end or start, so
+    # the travel row beyond one touches that run
+    stand = standing_rows(traj)
+    stand[0] = False
+    at_bead = ext | stand
+    prv_bead = np.insert(at_bead[:-1], 0, False)
+    nxt_bead = np.append(at_bead[1:], False)
+
     # travel: Cartesian where the tool keeps its orientation and the row touches a run
     qn = q / np.linalg.norm(q, axis=1, keepdims=True)
     dot = np.abs(np.einsum("ij,ij->i", qn[1:], qn[:-1]))
     turn = np.insert(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)), 0, 0.0)
     same_conf = np.insert(np.all(conf[1:] == conf[:-1], axis=1), 0, False)
     if cartesian_travel is None:
-        cart = ~ext & (turn < _ORI_SAME_RAD) & same_conf & (prv_ext | nxt_ext)
+        cart = ~ext & (turn < _ORI_SAME_RAD) & same_conf & (prv_bead | nxt_bead)
     else:
         cart = np.asarray(cartesian_travel, dtype=bool).reshape(M) & ~ext
     cart[0] = False
-    # rows that do not move (the G-code's retract / prime, planner/retract.py) are waits at
-    # standstill with their extruder action, not moves
-    stand = standing_rows(traj)
-    stand[0] = False
     cart &= ~stand
     linear = ext | cart           # rows written to a robtarget
     linear_idx = np.flatnonzero(linear)
@@ -689,7 +694,7 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     zone = np.where(fine, "fine", np.where(ext, opts["zone"], opts["travel_zone"])).astype(object)
     # where a travel meets a bead (the arrival at a run's start point, the row after its end) a
     # larger zone would round the bead's first or last millimetres off
-    meets = ~ext & (nxt_ext | prv_ext) & ~fine
+    meets = ~ext & (nxt_bead | prv_bead) & ~fine
     zone[meets] = _smaller_zone(opts["travel_zone"], "z1")
 
     pre = np.full(M, "", dtype=object)

@@ -207,6 +207,10 @@ def test_gcode_retract_and_prime_run_at_standstill(plan):
     assert all(ext[i - 1] and steps[i - 1].ao > 0 for i in back)
     assert all(ext[i + 1] and steps[i + 1].ao > 0 for i in fwd)
     assert all(steps[i + 1].ao == 0 for i in back) and all(steps[i - 1].ao == 0 for i in fwd)
+    # the travel leaves the retracted bead and lowers onto the primed start in straight lines
+    # (a joint move would swing the angled nozzle through the part)
+    assert all(steps[i + 1].instr == "MoveL" for i in back if i + 1 < len(steps))
+    assert all(steps[i - 1].instr == "MoveL" for i in fwd if i > 1)
     # the report says the same, and the plan's clock holds the waits
     a = res.actions
     assert (a.retracts, a.primes, a.skipped) == (62, 62, 0)

@@ -811,23 +811,24 @@ def _standstill_text(traj: Trajectory, T: np.ndarray, T_prec: np.ndarray, stand:
     The move before stands (`fine`), so these run while the robot stands."""
     idx = np.flatnonzero(stand)
     rate = np.asarray(traj.e_rate_mm_s, dtype=np.float64)[idx]
-    text = np.empty(idx.size, dtype=object)
-    lines = np.ones(idx.size, dtype=np.int64)
+    waits = _format_rows("    WaitTime \\InPos, %.*f;\n\0", [T_prec[idx], T[idx]])
+    sig = np.where(rate < 0, names["retract"], np.where(rate > 0, names["prime"], ""))
+    by_signal = (rate != 0) & (sig != "") & (extruder != "none")
+    by_ao = (rate != 0) & ~by_signal & (extruder in ("ao", "triggspeed"))
+    on = np.full(idx.size, "", dtype=object)
+    off = np.full(idx.size, "", dtype=object)
+    on[by_signal] = "    SetDO " + sig[by_signal].astype(object) + ", 1;\n"
+    off[by_signal] = "    SetDO " + sig[by_signal].astype(object) + ", 0;\n"
+    if by_ao.any():
+        value = rate[by_ao] * ao_scale
+        prec = _sig7_decimals(value, 4)
+        on[by_ao] = _format_rows(f"    SetAO {names['ao']}, %.*f;\n\0",
+                                 [prec, _round_to(value, prec) + 0.0])
+        off[by_ao] = f"    SetAO {names['ao']}, 0;\n"
+    text = on + waits + off
+    lines = 1 + 2 * (by_signal | by_ao).astype(np.int64)
+    bare = int(((rate != 0) & ~by_signal & ~by_ao).sum()) if extruder != "none" else 0
     notes = []
-    waits = [f"    WaitTime \\InPos, {T[i]:.{int(T_prec[i])}f};\n" for i in idx]
-    bare = 0
-    for k, (i, r) in enumerate(zip(idx, rate)):
-        sig = names["retract"] if r < 0 else names["prime"] if r > 0 else ""
-        if r != 0 and sig and extruder != "none":
-            on, off = f"    SetDO {sig}, 1;\n", f"    SetDO {sig}, 0;\n"
-        elif r != 0 and extruder in ("ao", "triggspeed"):
-            on = f"    SetAO {names['ao']}, {_num(r * ao_scale, 4)};\n"
-            off = f"    SetAO {names['ao']}, 0;\n"
-        else:
-            bare += r != 0 and extruder != "none"
-            on = off = ""
-        text[k] = on + waits[k] + off
-        lines[k] = 1 + 2 * bool(on)
     if bare:
         notes.append(f"{bare} retract / prime actions of the G-code are waits without an "
                      f"extruder action: name extruder_retract_do / extruder_prime_do in the cell's "

@@ -225,6 +225,19 @@ def test_gcode_retract_and_prime_run_at_standstill(plan):
     assert all(m.ao == 0 for m in sw)
     assert all(m.signals.get("DO_Retract", 0) == 0 and m.signals.get("DO_Prime", 0) == 0
                for m in sig.moves if m.instr != "WaitTime")
+    # every mode writes a program the independent reader accepts; "do" without the signals and
+    # "none" only wait (the same time), and "do" says so
+    from planner.rapid_read import read_program
+    io = (cell.ao_signal, cell.do_signal, "DO_Retract", "DO_Prime")
+    for mode, c in (("do", cell), ("do", rapid_cell(res.cell)), ("none", rapid_cell(res.cell))):
+        n: list[str] = []
+        prog = render_rapid("dome", traj, c, conf, max_lines=MAX_LINES, extruder=mode, notes=n)
+        rd = read_program(prog, signals=io)
+        assert rd.problems == []
+        w = rd.moves.instr == "WaitTime"
+        assert w.sum() == 124 and np.isclose(np.nansum(rd.moves.t_s), res.timing.cycle_s)
+        bare = mode == "do" and not c.retract_do
+        assert any("waits without an extruder action" in x for x in n) == bare
 
 
 def test_retractions_keep_the_robot_standing_and_cost_their_time(plan):

@@ -132,7 +132,7 @@ def gcode_actions(traj: Trajectory, tp: Toolpath, default_mm_s: float = DEFAULT_
 def stand_rows(traj: Trajectory, tp: Toolpath) -> np.ndarray:
     """Toolpath rows (sorted) of the run ends and start points where the G-code retracts or
     primes: the robot must stand there, so the travel from / to them is not chained."""
-    retract, _, prime, _ = gcode_actions(traj, tp, firmware_mm=1.0)
+    retract, _, prime, _ = gcode_actions(traj, tp)      # any length > 0 marks a G10
     src = np.asarray(traj.source_row, np.int64)
     return np.unique(src[(retract > 0) | (prime > 0)])
 

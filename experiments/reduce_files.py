@@ -56,11 +56,19 @@ def hops_over_beads(traj, radius_mm: float, bead_mm: float = 0.1, step_mm: float
     return n
 
 
+# the 5-axis samples and the machine their rotary words are for (README: "Five-axis G-code")
+MACHINES = {"open5x_propeller_UV.gcode": "open5x", "s4_pi_side_paint_BC_G93.gcode": "s4_core_r_theta"}
+
+
 def _plan(f: Path, opts: PlanOptions):
+    tag = ""
+    if f.name in MACHINES:
+        opts = replace(opts, machine=MACHINES[f.name])
+        tag = f" (--machine {MACHINES[f.name]})"
     try:
-        return plan_gcode(f, opts), ""
+        return plan_gcode(f, opts), tag
     except InputError:  # the quirks file: planned repaired, as in sample_files.py
-        return plan_gcode(f, replace(opts, fix_z_drops=True)), " (--fix-z-drops)"
+        return plan_gcode(f, replace(opts, fix_z_drops=True)), tag + " (--fix-z-drops)"
 
 
 def main() -> None:
@@ -73,13 +81,14 @@ def main() -> None:
         raise SystemExit(f"no G-code under {a.data}")
     print("| file | targets before / after | moves/s p50 / p99 / max (before p99) | shortest move ms "
           "| max deviation mm / deg | short moves slowed | modules | cycle s before -> after | "
-          "change | hops over beads 0.25 / 0.45 mm | RAPID warnings |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "change | hops over beads 0.25 / 0.45 mm | retracts / primes at standstill (s) | "
+          "RAPID warnings |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for f in files:
         base, tag = _plan(f, PlanOptions(reduce=ReduceOptions(enabled=False)))
         res, _ = _plan(f, PlanOptions())
         if res.timing is None or base.timing is None:
-            print(f"| {f.relative_to(a.data)}{tag} | infeasible |" + " |" * 9)
+            print(f"| {f.relative_to(a.data)}{tag} | infeasible |" + " |" * 10)
             continue
         rep = res.reduction
         mv = move_rate_stats(res.trajectory)["all"]
@@ -97,7 +106,9 @@ def main() -> None:
               f"{mv['shortest_move_ms']:.1f} | {rep.max_path_dev_mm:.4f} / "
               f"{rep.max_orient_dev_deg:.3f} | {rep.short_moves_slowed:,} | {modules} | "
               f"{c0:.1f} -> {c1:.1f} | {100 * (c1 / c0 - 1):+.2f} % | "
-              f"{hops_over_beads(traj, 0.25)} / {hops_over_beads(traj, 0.45)} | {len(notes)} |",
+              f"{hops_over_beads(traj, 0.25)} / {hops_over_beads(traj, 0.45)} | "
+              f"{res.actions.retracts:,} / {res.actions.primes:,} ({res.actions.standstill_s:.1f}) | "
+              f"{len(notes)} |",
               flush=True)
 
 

@@ -24,6 +24,7 @@ from .normals import NormalOptions, Normals, estimate_normals
 from .orient import OrientOptions, OrientReport, plan_orientation
 from .progress import Progress
 from .reduce import ReduceOptions, ReduceReport, reduce_points
+from .retract import ActionReport, add_standstill_actions, stand_rows
 from .timing import TimingLimits, TimingReport, TravelSpec, time_trajectory
 from .toolpath import Toolpath
 from .trajectory import Trajectory
@@ -115,6 +116,7 @@ class PlanResult:
     stage_s: dict = field(default_factory=dict)
     travel_problem: str | None = None   # why a travel between runs cannot be planned
     reduction: ReduceReport | None = None
+    actions: ActionReport | None = None  # the G-code's retract / prime at standstill
     rapid_warnings: list = field(default_factory=list)  # what the RAPID export could not make safe
     collision: CollisionReport | None = None
     clearance: object = None            # collision.Clearance per trajectory row (None: off)
@@ -164,9 +166,13 @@ def timing_setup(cell: Cell, opts: PlanOptions = PlanOptions()) -> tuple[TimingL
     # travel samples no closer than the shortest move at the travel speed cap
     min_move_s = opts.reduce.min_move_ms * 1e-3 if opts.reduce.enabled else 0.0
     step_m = max(TravelSpec.travel_step_m, TravelSpec.travel_speed_m_s * min_move_s)
+    # ... and no closer in tool turn than the wrist (axes 4, 5) turns in that time: a turn on
+    # the spot sampled every 3 deg took 15-19 ms a sample
+    wrist_deg_s = float(np.degrees(np.max(limits.vel_rad_s[3:5]))) * limits.vel_scale
+    step_deg = max(TravelSpec.travel_step_deg, wrist_deg_s * min_move_s)
     travel = TravelSpec(ik=lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
                         fk=lambda q: tcp_fk(cell, q), clearance_m=opts.lift_mm * 1e-3,
-                        travel_step_m=step_m, min_move_s=min_move_s)
+                        travel_step_m=step_m, travel_step_deg=step_deg, min_move_s=min_move_s)
     return limits, travel
 
 
@@ -251,6 +257,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     travel_problem = None
     reduction = None
     clear = None
+    actions = None
     # collision after the point reduction: the beads come from every point, the checks and the
     # avoidance run on the targets the robot is sent to (a fifth of the rows on a sliced part)
     full = traj
@@ -265,11 +272,18 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     if orep.unreachable_count == 0 and crep.unresolved_count == 0:
         t = time.perf_counter()
         limits, travel = timing_setup(cell, opts)
+        firmware_mm = travel.retract_mm         # stands for a G10's length (not in the file)
+        travel = _gcode_retraction(traj, tp, travel)
         try:
             traj, timing = time_trajectory(traj, limits, travel, solver=opts.timing_solver,
                                            progress=bar("timing"))
             traj, timing, clear = _lift_travels(traj, timing, cell, opts, crep, limits, travel,
                                                 part)
+            rows_before = traj.t_s.copy()
+            traj, timing = _thin_travel(traj, timing, travel)
+            traj, timing, actions = _standstill_actions(traj, tp, timing, travel, firmware_mm)
+            if len(traj) != len(rows_before) or not np.array_equal(traj.t_s, rows_before):
+                clear = None        # rows dropped or added: the final pass checks them anew
         except InfeasiblePlan as e:
             # the path is reachable but a move between runs is not: same outcome as unreachable
             # points (exit 3, report, no RAPID), with the reason in the report
@@ -287,6 +301,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     return PlanResult(gcode=Path(gcode), options=opts, toolpath=tp, normals=nr, cell=cell,
                       trajectory=traj, orient=orep, timing=timing, stage_s=stage_s,
                       travel_problem=travel_problem, reduction=reduction, collision=crep,
+                      actions=actions,
                       placement=placement,
                       clearance=clear)
 
@@ -338,6 +353,37 @@ def _lift_travels(traj, timing, cell, opts, crep, limits, travel, part):
     return traj, timing, clear
 
 
+def _gcode_retraction(traj: Trajectory, tp: Toolpath, travel: TravelSpec) -> TravelSpec:
+    """Where the G-code retracts or primes between runs the robot stands for it (not chained),
+    and those actions replace the timing stage's own retract during the lift."""
+    rows = stand_rows(traj, tp)
+    if not rows.size:
+        return travel
+    return replace(travel, stand_rows=rows, retract_mm=0.0)
+
+
+def _thin_travel(traj: Trajectory, timing: TimingReport, travel: TravelSpec):
+    """Travel samples no closer in time than the shortest move (planner/reduce.py)."""
+    from .reduce import thin_travel
+    traj, kept = thin_travel(traj, travel.min_move_s)
+    d = timing.dips       # its rows are run rows, which all stay
+    return traj, replace(timing, dips=replace(d, start_row=np.searchsorted(kept, d.start_row),
+                                              end_row=np.searchsorted(kept, d.end_row)))
+
+
+def _standstill_actions(traj: Trajectory, tp: Toolpath, timing: TimingReport,
+                        travel: TravelSpec, firmware_mm: float):
+    """The G-code's retract / prime as standstill rows; their time is in the cycle time."""
+    traj, rep, new_index = add_standstill_actions(traj, tp, travel.retract_mm_s, firmware_mm)
+    if rep.standstill_s > 0:
+        d = timing.dips
+        dips = replace(d, start_row=new_index[d.start_row], end_row=new_index[d.end_row])
+        t = np.asarray(traj.t_s)
+        timing = replace(timing, cycle_s=float(t[-1] - t[0]), dips=dips,
+                         travel_s=timing.travel_s + rep.standstill_s)
+    return traj, timing, rep
+
+
 def _untimed(traj: Trajectory) -> Trajectory:
     """The extrusion rows of a timed trajectory, as the orientation stage gave them."""
     keep = traj.source_row >= 0
@@ -371,6 +417,8 @@ def rapid_cell(cell: Cell):
                      wobj_mm=tuple(wobj[:3, 3] * 1e3),
                      wobj_quat_wxyz=tuple(kin.matrix_to_quat(wobj)),
                      ao_signal=cell.extruder_ao, do_signal=cell.extruder_do,
+                     retract_do=cell.signals.get("extruder_retract_do", ""),
+                     prime_do=cell.signals.get("extruder_prime_do", ""),
                      ao_scale=float(cell.rapid.get("ao_scale", 1.0)))
 
 
@@ -446,6 +494,8 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
             d["gcode_line"] = int(line[d["start_row"]])
     if res.reduction is not None:
         metrics["reduction"] = res.reduction.summary()
+    if res.actions is not None:
+        metrics["extruder_actions"] = res.actions.summary()
     stage_s = dict(res.stage_s)
     stage_s.update({f"orient.{k}": v for k, v in res.orient.stage_s.items()})
     report = build_report(

@@ -33,7 +33,10 @@ the robot, so after a fly-by point they would fire while the nozzle is still ext
 Each run's last segment carries a second trigger (`\\T2`, or the only one) at distance 0 from
 its end point that sets the output to 0; these constant triggers (`nps_off`, and `nps_on` of
 "do") are defined once at the start of main. Travel rows run with the output at 0 (the timing
-stage's retract / unretract rates on travel rows are not exported).
+stage's retract / unretract rates on travel rows are not exported). Rows that do not move (the
+G-code's retract / prime, planner/retract.py) are a `WaitTime \\InPos` of their planned time at
+standstill, with the analog output at their (negative for a retract) filament rate, or the
+cell's retract / prime digital output high, during it.
 Speeddata: one `nps_vN` per distinct commanded feed of the extrusion rows (mm/s), one for all
 travel rows (their fastest); `\\T` (the time of the whole move) replaces the speeddata, which
 only has to be valid; its orientation speed is raised above the fastest planned reorientation
@@ -74,6 +77,7 @@ import numpy as np
 from .atomic import StagedOutputs
 from .errors import InputError
 from .progress import Progress
+from .retract import standing_rows
 from .trajectory import Trajectory
 
 RAPID_MAX_IDENT = 32
@@ -100,6 +104,9 @@ TRIG_OFF = "nps_off"       # output 0 at the end of a run's last segment
 LOAD_DIR = "nps_dir"
 LOAD_SESSIONS = ("nps_load1", "nps_load2")
 _PART_HEADER_LINES = 6   # MODULE, 2 comments, PROC, ENDPROC, ENDMODULE
+# a part shorter than this may not give the controller time to load the next one (a 20,000-line
+# module is read in well under this on a controller's flash disk; the replay test models it)
+MIN_PRELOAD_S = 5.0
 _ORI_SAME_RAD = math.radians(0.05)  # travel rows turning less than this count as Cartesian
 _MAX_SPEEDDATA = 64
 _V_ORI_DEG_S = 500        # orientation speed of the predefined speeddata
@@ -123,6 +130,11 @@ class RapidCell:
     ao_signal: str = "AO_Extruder"       # controller signals (configured on the controller)
     do_signal: str = "DO_Extruder"
     ao_scale: float = 1.0                # analog value per filament mm/s
+    # digital outputs the extruder retracts / primes on while high ([signals]
+    # extruder_retract_do, extruder_prime_do); "": the analog output carries a negative / positive
+    # rate for the action instead ("ao", "triggspeed"), or the robot only waits ("do", "none")
+    retract_do: str = ""
+    prime_do: str = ""
 
 
 # ---- names -------------------------------------------------------------------------------------
@@ -297,13 +309,17 @@ def render_rapid(stem: str, traj: Trajectory, cell: RapidCell, confdata: np.ndar
         wobj = sanitize_identifier(wobj + "_wobj")
     ao = _check_signal(cell.ao_signal, "analog output") if extruder in ("ao", "triggspeed") else ""
     do = _check_signal(cell.do_signal, "digital output") if extruder == "do" else ""
-    names = {"tool": tool, "wobj": wobj, "ao": ao, "do": do}
+    names = {"tool": tool, "wobj": wobj, "ao": ao, "do": do,
+             "retract": _check_signal(cell.retract_do, "retract output") if cell.retract_do
+             else "",
+             "prime": _check_signal(cell.prime_do, "prime output") if cell.prime_do else ""}
 
     conf = steady_confdata(conf, np.degrees(np.asarray(traj.q_rad, dtype=np.float64)))
     rows, speeds = _render_rows(traj, conf, names, extruder, opts, cartesian_travel,
                                 cell.ao_scale, scale_lag_s, dip_lag_s, ao_step)
     decls = _declarations(cell, tool, wobj, speeds, extruder)
-    off = _extruder_off(extruder, names)
+    off = _extruder_off(extruder, names) + [f"    SetDO {names[k]}, 0;" for k in (
+        "retract", "prime") if names[k] and extruder != "none"]
     triggers = _constant_triggers(extruder, names, scale_lag_s)
     info = [f"! nps: {_comment(stem)}: {M - 1} moves, robot {_comment(cell.robot_name)}",
             f"! extruder {extruder}; times are the planned segment times (\\T)"]
@@ -326,6 +342,15 @@ def render_rapid(stem: str, traj: Trajectory, cell: RapidCell, confdata: np.ndar
 
     load_path = _load_path(load_dir)
     bounds, over = _plan_parts(rows, max_lines - _PART_HEADER_LINES)
+    # part k + 1 loads while part k runs (StartLoad \\Dynamic at its start); WaitLoad at the
+    # boundary waits only for what is left of the load, at a standstill not in the cycle time
+    t_plan = np.asarray(traj.t_s, dtype=np.float64)
+    part_s = t_plan[bounds[1:] - 1] - t_plan[np.maximum(bounds[:-1] - 1, 0)]
+    for k in np.flatnonzero(part_s[:-1] < MIN_PRELOAD_S):
+        rows.notes.append(
+            f"part {k + 2} loads while part {k + 1} runs, which takes only {part_s[k]:.1f} s "
+            f"(under {MIN_PRELOAD_S:g} s): WaitLoad may keep the robot standing there longer "
+            f"than planned")
     for k, n in over:
         a, b = int(bounds[k]), int(bounds[k + 1])
         rows.notes.append(
@@ -601,20 +626,30 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     run_end = ext & ~(nxt_ext & same_run_next)
     at_rest = np.asarray(traj.v_m_s, dtype=float) <= _REST_M_S
 
+    # rows that do not move (the G-code's retract / prime, planner/retract.py) are waits at
+    # standstill with their extruder action, not moves; they stand at a run's end or start, so
+    # the travel row beyond one touches that run
+    stand = standing_rows(traj)
+    stand[0] = False
+    at_bead = ext | stand
+    prv_bead = np.insert(at_bead[:-1], 0, False)
+    nxt_bead = np.append(at_bead[1:], False)
+
     # travel: Cartesian where the tool keeps its orientation and the row touches a run
     qn = q / np.linalg.norm(q, axis=1, keepdims=True)
     dot = np.abs(np.einsum("ij,ij->i", qn[1:], qn[:-1]))
     turn = np.insert(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)), 0, 0.0)
     same_conf = np.insert(np.all(conf[1:] == conf[:-1], axis=1), 0, False)
     if cartesian_travel is None:
-        cart = ~ext & (turn < _ORI_SAME_RAD) & same_conf & (prv_ext | nxt_ext)
+        cart = ~ext & (turn < _ORI_SAME_RAD) & same_conf & (prv_bead | nxt_bead)
     else:
         cart = np.asarray(cartesian_travel, dtype=bool).reshape(M) & ~ext
     cart[0] = False
+    cart &= ~stand
     linear = ext | cart           # rows written to a robtarget
     linear_idx = np.flatnonzero(linear)
     joint_idx = np.flatnonzero(~linear)
-    joint_idx = joint_idx[joint_idx > 0]
+    joint_idx = joint_idx[(joint_idx > 0) & ~stand[joint_idx]]
 
     if np.any(np.diff(t) <= 0):
         raise ValueError("t_s must be strictly increasing")
@@ -633,11 +668,12 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     v = np.where(np.isfinite(feed) & (feed > 0), feed, mean)
     v = np.clip(np.rint(v), 1, 7000).astype(np.int64)
     # travel rows are sampled at varying speed: one speeddata (their fastest) serves them all
-    travel_rows = ~ext
+    travel_rows = ~ext & ~stand
     travel_rows[0] = False
     if travel_rows.any():
         v[travel_rows] = v[travel_rows].max()
     v[0] = 0
+    v[stand] = v[np.flatnonzero(stand) - 1]        # no speeddata of their own
     if np.unique(v[1:]).size > _MAX_SPEEDDATA:  # two significant digits keep the list short
         mag = 10.0 ** np.floor(np.log10(np.maximum(v, 1)) - 1)
         v = np.where(v >= 100, (np.rint(v / mag) * mag).astype(np.int64), v)
@@ -658,7 +694,7 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     zone = np.where(fine, "fine", np.where(ext, opts["zone"], opts["travel_zone"])).astype(object)
     # where a travel meets a bead (the arrival at a run's start point, the row after its end) a
     # larger zone would round the bead's first or last millimetres off
-    meets = ~ext & (nxt_ext | prv_ext) & ~fine
+    meets = ~ext & (nxt_bead | prv_bead) & ~fine
     zone[meets] = _smaller_zone(opts["travel_zone"], "z1")
 
     pre = np.full(M, "", dtype=object)
@@ -753,10 +789,51 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     text[0] = (f"    MoveAbsJ [[{d0}],{EAX}], {opts['start_speed']}, fine, {names['tool']};\n")
 
     lines = 1 + n_pre
-    # a part may start only where the robot stands (after a fine row) with the extruder off
-    legal = (~ext | run_start) & np.insert(fine[:-1], 0, False)
+    notes: list[str] = []
+    if stand.any():
+        text[stand], lines[stand], note = _standstill_text(traj, T, T_prec, stand, names,
+                                                           extruder, ao_scale)
+        notes += note
+    # a part may start only where the robot stands (after a fine row) with the extruder off,
+    # not between a run's end and its retract nor between a prime and the bead it is for
+    rate = np.asarray(traj.e_rate_mm_s, dtype=np.float64)
+    primed = np.insert((stand & (rate > 0))[:-1], 0, False)
+    legal = (~ext | run_start) & np.insert(fine[:-1], 0, False) & ~(stand & (rate < 0)) & ~primed
     legal[0] = False
-    return _Rows(text=text, lines=lines, legal_cut=legal, run=run), speeds
+    return _Rows(text=text, lines=lines, legal_cut=legal, run=run, notes=notes), speeds
+
+
+def _standstill_text(traj: Trajectory, T: np.ndarray, T_prec: np.ndarray, stand: np.ndarray,
+                     names: dict, extruder: str, ao_scale: float):
+    """Lines of the rows that do not move: a wait at standstill (`WaitTime \\InPos`, the
+    planned time) with the row's extruder action around it: the retract / prime output high, or
+    the analog output at the row's filament rate (< 0 retracts), set back to 0 after the wait.
+    The move before stands (`fine`), so these run while the robot stands."""
+    idx = np.flatnonzero(stand)
+    rate = np.asarray(traj.e_rate_mm_s, dtype=np.float64)[idx]
+    waits = _format_rows("    WaitTime \\InPos, %.*f;\n\0", [T_prec[idx], T[idx]])
+    sig = np.where(rate < 0, names["retract"], np.where(rate > 0, names["prime"], ""))
+    by_signal = (rate != 0) & (sig != "") & (extruder != "none")
+    by_ao = (rate != 0) & ~by_signal & (extruder in ("ao", "triggspeed"))
+    on = np.full(idx.size, "", dtype=object)
+    off = np.full(idx.size, "", dtype=object)
+    on[by_signal] = "    SetDO " + sig[by_signal].astype(object) + ", 1;\n"
+    off[by_signal] = "    SetDO " + sig[by_signal].astype(object) + ", 0;\n"
+    if by_ao.any():
+        value = rate[by_ao] * ao_scale
+        prec = _sig7_decimals(value, 4)
+        on[by_ao] = _format_rows(f"    SetAO {names['ao']}, %.*f;\n\0",
+                                 [prec, _round_to(value, prec) + 0.0])
+        off[by_ao] = f"    SetAO {names['ao']}, 0;\n"
+    text = on + waits + off
+    lines = 1 + 2 * (by_signal | by_ao).astype(np.int64)
+    bare = int(((rate != 0) & ~by_signal & ~by_ao).sum()) if extruder != "none" else 0
+    notes = []
+    if bare:
+        notes.append(f"{bare} retract / prime actions of the G-code are waits without an "
+                     f"extruder action: name extruder_retract_do / extruder_prime_do in the cell's "
+                     f"[signals] for '{extruder}' mode")
+    return text, lines, notes
 
 
 def _smaller_zone(a: str, b: str) -> str:

@@ -163,6 +163,9 @@ class TravelSpec:
     # the program starts straight above its first point and ends straight above its last, this
     # high (halved where the IK has no path, down to 5 mm, else skipped); 0 turns it off
     approach_m: float = 50.0e-3
+    # Toolpath rows (sorted) where the robot must stand: a run end the G-code retracts at, a
+    # start point it primes at (planner/retract.py); travels from / to them are not chained
+    stand_rows: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -1210,8 +1213,10 @@ def _chain_joints(traj: Trajectory, e_rows: np.ndarray, b_rows: np.ndarray, chai
     return chain, np.where(chain, f, 0.0)
 
 
-def _slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Unit quaternions from q0 to q1 (rows) at fraction f, along the shorter arc."""
+def slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Unit quaternions from q0 to q1 (rows) at fraction f, along the shorter arc: how the
+    controller interpolates the orientation of a linear move (the travel legs here, the merge test
+    of planner/reduce.py)."""
     d = np.einsum("ij,ij->i", q0, q1)
     q1 = np.where(d[:, None] < 0, -q1, q1)
     om = np.arccos(np.clip(np.abs(d), 0.0, 1.0))
@@ -1261,7 +1266,7 @@ def _travel_paths(traj: Trajectory, e_rows: np.ndarray, b_rows: np.ndarray, z_tr
     f = (np.arange(pid.size) - off[pid] + 1) / cnt.ravel()[pid]
     tid, piece = pid // 3, pid % 3
     xyz = A.reshape(-1, 3)[pid] + f[:, None] * (B - A).reshape(-1, 3)[pid]
-    quat = _slerp(QA.reshape(-1, 4)[pid], QB.reshape(-1, 4)[pid], f)
+    quat = slerp(QA.reshape(-1, 4)[pid], QB.reshape(-1, 4)[pid], f)
     last = np.cumsum(cnt.sum(axis=1)) - 1            # each travel's final point: the next start
     xyz[last], quat[last] = pb, qtb
     # joints near the joint-space line between the ends (keeps J4/J6 on the same turn)
@@ -1473,7 +1478,7 @@ def _lift_leg(p: np.ndarray, quat: np.ndarray, qn: np.ndarray, zs: float, up: bo
     xyz = np.tile(p, (n, 1))
     xyz[:, 2] = p[2] + (zs - p[2]) * h
     quats = (np.tile(quat, (n, 1)) if quat_top is None
-             else _slerp(np.tile(quat, (n, 1)), np.tile(quat_top, (n, 1)), h))
+             else slerp(np.tile(quat, (n, 1)), np.tile(quat_top, (n, 1)), h))
     q = np.asarray(spec.ik(xyz, quats, np.tile(qn, (n, 1))), float)
     seq = np.vstack((qn, q)) if up else np.vstack((q, qn))
     if not np.all(np.isfinite(q)) or np.abs(np.diff(seq, axis=0)).max() > spec.travel_max_dq_rad:
@@ -1857,6 +1862,10 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
     if n_runs > 1:
         rows0, run0, _ = _run_rows(firsts, lasts)
         cand = _chain_candidates(traj, lasts[:-1], firsts[1:] - 1, travel)
+        if travel.stand_rows is not None and travel.stand_rows.size:
+            src = np.asarray(traj.source_row)
+            cand &= ~(np.isin(src[lasts[:-1]], travel.stand_rows)
+                      | np.isin(src[firsts[1:] - 1], travel.stand_rows))
         cand, chain_feed = _chain_joints(traj, lasts[:-1], firsts[1:] - 1, cand, travel, limits)
         if travel.min_move_s > 0:
             hop = np.linalg.norm(traj.xyz_m[firsts[1:] - 1] - traj.xyz_m[lasts[:-1]], axis=1)

@@ -118,11 +118,14 @@ def tool_shapes(cell, opts: CollisionOptions) -> ToolShapes:
 
 
 def printing_rows(traj: Trajectory, near_mm: float = 1.5) -> np.ndarray:
-    """Rows where the nozzle lays or is about to lay a bead, and travel rows within near_mm of
-    path from such a row (a short hop to the next line at print height): the tip slice may
-    touch the beads there, as on every printer that does not lift for a hop."""
-    p = traj.extrude.copy()
-    p[:-1] |= traj.extrude[1:]
+    """Rows where the nozzle lays or is about to lay a bead, a standstill at a bead's end or start
+    (the G-code's retract / prime there), and travel rows within near_mm of path from such a row
+    (a short hop to the next line at print height): the tip slice may touch the beads there, as
+    on every printer that does not lift for a hop."""
+    from ..retract import standing_rows
+    stand = standing_rows(traj)
+    p = traj.extrude | stand
+    p[:-1] |= traj.extrude[1:] | stand[1:]
     if len(p) == 0 or near_mm <= 0 or not p.any():
         return p
     step = np.zeros(len(p))

@@ -7,7 +7,9 @@ Most of the points sit on non-planar layers (the expensive case: planar layers a
 "wave" (this script's own surface) is a short wave, 2 mm high with a 20 mm period: a quadric disc
 fit leaves about 0.005 mm of the surface's own shape, which the old noise check took for noise.
 "plain" is the per-layer Delaunay method without any filtering or fit (`seed_normals`) on the same
-points: reading plus our normals should take no longer than it.
+points: reading plus our normals should take no longer than it (the bar line). `--repeat N` runs
+read, normals and plain N times each, interleaved, and keeps each one's fastest wall time (the
+machine is shared: the fastest run is the one least disturbed) and its CPU time.
 """
 from __future__ import annotations
 
@@ -39,6 +41,7 @@ def main() -> None:
     ap.add_argument("--base", type=int, default=2, help="planar base layers")
     ap.add_argument("--noise", type=float, default=0.0, help="z noise (mm) on the non-planar layers")
     ap.add_argument("--no-plain", action="store_true", help="skip timing the plain Delaunay method")
+    ap.add_argument("--repeat", type=int, default=1, help="interleaved runs of each step, fastest kept")
     a = ap.parse_args()
     t = time.perf_counter()
     part = make_part(a.surface, a.outline, size_mm=a.size, n_nonplanar=a.nonplanar, n_base=a.base,
@@ -49,37 +52,42 @@ def main() -> None:
     print(f"part: {len(rows):,} extrusion points ({on.sum():,} on {part.nonplanar_layer.sum()} non-planar "
           f"layers), {len(part.gcode) / 1e6:.1f} MB G-code, generated in {t_gen:.1f} s")
     tp = part.to_toolpath()
-    read_s = None
-    try:
-        from planner.gcode import read_gcode
-        with tempfile.TemporaryDirectory() as d:
-            path = Path(d) / "bench.gcode"
-            path.write_text(part.gcode)
-            t = time.perf_counter()
-            tp_read = read_gcode(path)
-            read_s = time.perf_counter() - t
-        if len(tp_read.extrusion_points()) == len(rows):
-            tp = tp_read
-    except ImportError:
-        pass
-    t = time.perf_counter()
-    nr = estimate_normals(tp, NormalOptions(method=a.method))
-    normals_s = time.perf_counter() - t
+    best: dict = {}     # step -> fastest wall seconds
+    cpu: dict = {}      # step -> CPU seconds of that run
+
+    def timed(name, fn):
+        t, c = time.perf_counter(), time.process_time()
+        out = fn()
+        wall, c = time.perf_counter() - t, time.process_time() - c
+        if name not in cpu or wall < best[name]:
+            best[name], cpu[name] = wall, c
+        return out
+
+    from planner.gcode import read_gcode
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "bench.gcode"
+        path.write_text(part.gcode)
+        for _ in range(max(1, a.repeat)):
+            tp_read = timed("read", lambda: read_gcode(path))
+            if len(tp_read.extrusion_points()) == len(rows):
+                tp = tp_read
+            nr = timed("normals", lambda: estimate_normals(tp, NormalOptions(method=a.method)))
+            if not a.no_plain:
+                timed("plain", lambda: seed_normals(tp))
+    read_s, normals_s, plain_s = best.get("read"), best["normals"], best.get("plain")
     for w in nr.warnings:
         print(f"warning: {w}")
-    plain_s = None
-    if not a.no_plain:
-        t = time.perf_counter()
-        seed_normals(tp)
-        plain_s = time.perf_counter() - t
     # the reader may keep rows the synth does not (E-only moves): extrusion points line up in order
     s = score_normals(part, rows, nr.normal).summary()
-    print(f"read:    {read_s:.2f} s" if read_s is not None else "read:    (planner.gcode not available)")
-    print(f"normals: {normals_s:.2f} s ({1e6 * normals_s / len(rows):.1f} us per point, method {a.method})")
-    if read_s is not None:
-        print(f"total:   {read_s + normals_s:.2f} s")
+    runs = f", fastest of {a.repeat}" if a.repeat > 1 else ""
+    print(f"read:    {read_s:.2f} s (CPU {cpu['read']:.2f} s{runs})")
+    print(f"normals: {normals_s:.2f} s (CPU {cpu['normals']:.2f} s; {1e6 * normals_s / len(rows):.1f} us per "
+          f"point, method {a.method})")
+    print(f"total:   {read_s + normals_s:.2f} s")
     if plain_s is not None:
-        print(f"plain:   {plain_s:.2f} s (per-layer Delaunay normals alone, seed_normals)")
+        print(f"plain:   {plain_s:.2f} s (CPU {cpu['plain']:.2f} s; per-layer Delaunay normals alone, seed_normals)")
+        ratio = (read_s + normals_s) / plain_s
+        print(f"bar:     read + normals / plain = {ratio:.2f} (<= 1: {'ok' if ratio <= 1 else 'NOT met'})")
     print(f"check:   interior mean {s['interior']['mean']:.3f} deg, max {s['interior']['max']:.2f}; "
           f"outline max {s['outline']['max']:.2f} deg")
 

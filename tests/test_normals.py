@@ -298,3 +298,44 @@ def test_cam_part_in_one_layer_is_built_from_beneath():
     assert last.sum() > 50000 and nr.wall[last].mean() > 0.9
     assert (nr.normal[nr.wall, 2] > 0).all()
     assert any("walls or spirals" in w for w in nr.warnings)
+
+
+_WAVE_W = 2 * np.pi / 20.0
+
+
+@pytest.fixture
+def short_wave(monkeypatch):
+    """A 2 mm high wave of 20 mm period (the clean-wave benchmark's surface): over 1.5 mm a
+    quadric leaves 0.005 mm of its third-order shape, more than the noise switch."""
+    from planner import synth
+    monkeypatch.setitem(synth.SURFACES, "wave", synth.Surface(
+        "wave", lambda x, y, s: 2.0 * (1.0 + np.sin(_WAVE_W * x) * np.cos(_WAVE_W * y)),
+        lambda x, y, s: (2.0 * _WAVE_W * np.cos(_WAVE_W * x) * np.cos(_WAVE_W * y),
+                         -2.0 * _WAVE_W * np.sin(_WAVE_W * x) * np.sin(_WAVE_W * y)), "test wave"))
+    return lambda noise_mm: make_part("wave", "ring", size_mm=60.0, n_base=1, n_nonplanar=1,
+                                      noise_mm=noise_mm, seed=3)
+
+
+def _noise_note(nr) -> float | None:
+    import re
+    for w in nr.warnings:
+        m = re.search(r"z noise up to ([0-9.]+) mm", w)
+        if m:
+            return float(m.group(1))
+    return None
+
+
+def test_clean_short_wave_raises_no_noise_alarm_and_noisy_one_does(short_wave):
+    """The file's rounding (0.001 mm: 0.0003 mm rms) is no noise: the clean wave keeps the mesh
+    and its accuracy; the same wave with 0.01 mm z noise switches and names about that noise."""
+    clean = short_wave(0.0)
+    nr = estimate_normals(clean.to_toolpath())
+    assert _noise_note(nr) is None, nr.warnings
+    s = score_normals(clean, nr.rows, nr.normal).summary()["interior"]
+    assert s["mean"] <= 0.2 and s["p99"] <= 1.0, s
+    noisy = short_wave(0.01)
+    nn = estimate_normals(noisy.to_toolpath())
+    sigma = _noise_note(nn)
+    assert sigma is not None and 0.007 <= sigma <= 0.013, nn.warnings
+    s = score_normals(noisy, nn.rows, nn.normal).summary()["interior"]
+    assert s["mean"] <= 0.3, s

@@ -252,19 +252,19 @@ def _fit_at_centres(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius:
 
 # ---- Delaunay vertex normals -----------------------------------------------------------------------
 
-def _angles(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
-    """Angle at p0 of triangles (p0, p1, p2); works for 2-D and 3-D points."""
-    a, b = p1 - p0, p2 - p0
-    if a.shape[1] == 2:
-        cr = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
-    else:
-        cr = np.linalg.norm(np.cross(a, b), axis=1)
-    return np.arctan2(cr, np.sum(a * b, axis=1))
+_SHEAR = 1e-7       # 0.00001 mm across 100 mm: far below the files' 0.001 mm
 
 
-def _triangulate(xy: np.ndarray) -> np.ndarray | None:
+def _triangulate(xy: np.ndarray, shear: bool = True) -> np.ndarray | None:
+    """XY Delaunay triangles. Sliced layers are rasters: the corners of their quads lie on circles,
+    and Qhull spends about a third of its time on those ties, then splits each quad either way. A
+    tiny shear breaks every tie the same way (the quad's shorter diagonal after the shear), which is
+    faster and gives smoother vertex normals; the triangles keep the true points."""
     try:
-        return Delaunay(xy - xy.mean(axis=0)).simplices
+        c = xy - xy.mean(axis=0)
+        if shear:
+            c = c + _SHEAR * np.column_stack((c[:, 1], 0.5 * c[:, 0]))
+        return Delaunay(c).simplices
     except (QhullError, ValueError):
         return None
 
@@ -274,23 +274,35 @@ def _mesh_normals(cloud: np.ndarray, opts: NormalOptions) -> tuple[np.ndarray, n
     s = _triangulate(cloud[:, :2])
     if s is None:
         return None
-    p0, p1, p2 = cloud[s[:, 0]], cloud[s[:, 1]], cloud[s[:, 2]]
-    e2 = np.stack([np.sum((b[:, :2] - a[:, :2]) ** 2, axis=1) for a, b in ((p0, p1), (p1, p2), (p2, p0))], 1)
-    longest2 = e2.max(axis=1)
-    a_xy = (p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0])
+    # per-component 1-D arrays: reductions along a short second axis are numpy's slow case
+    x, y, z = (np.ascontiguousarray(cloud[:, j]) for j in range(3))
+    i0, i1, i2 = s[:, 0], s[:, 1], s[:, 2]
+    ax, ay = x[i1] - x[i0], y[i1] - y[i0]        # edge p0 -> p1
+    bx, by = x[i2] - x[i1], y[i2] - y[i1]        # edge p1 -> p2
+    cx, cy = x[i0] - x[i2], y[i0] - y[i2]        # edge p2 -> p0
+    longest2 = np.maximum(np.maximum(ax * ax + ay * ay, bx * bx + by * by), cx * cx + cy * cy)
+    a_xy = -(ax * cy - ay * cx)                  # (p1 - p0) x (p2 - p0), z: twice the XY area
     max_edge = max(opts.max_edge_widths * opts.line_width_mm, 1.5 * opts.resample_mm)
-    keep = (longest2 <= max_edge**2) & (np.abs(a_xy) >= opts.min_quality * longest2)
-    s, p0, p1, p2 = s[keep], p0[keep], p1[keep], p2[keep]
-    n = np.cross(p1 - p0, p2 - p0)
-    n = _unit(n * np.where(n[:, 2] < 0, -1.0, 1.0)[:, None])    # a height field's top faces up
+    keep = np.flatnonzero((longest2 <= max_edge**2) & (np.abs(a_xy) >= opts.min_quality * longest2))
+    i0, i1, i2 = i0[keep], i1[keep], i2[keep]
+    ax, ay, bx, by, cx, cy, a_xy = ax[keep], ay[keep], bx[keep], by[keep], cx[keep], cy[keep], a_xy[keep]
+    az, bz = z[i1] - z[i0], z[i2] - z[i1]
+    cz = -(az + bz)
+    # normal (p1 - p0) x (p2 - p0), turned up (a height field's top faces up)
+    up = np.where(a_xy < 0, -1.0, 1.0)
+    nx, ny, nz = -(ay * cz - az * cy) * up, -(az * cx - ax * cz) * up, a_xy * up
+    area2 = np.sqrt(nx * nx + ny * ny + nz * nz)
+    inv = 1.0 / np.where(area2 > 0, area2, 1.0)
+    # the angle at each corner: both edges there share the triangle's |cross| (twice its area)
+    d3 = (-(ax * cx + ay * cy + az * cz), -(bx * ax + by * ay + bz * az), -(cx * bx + cy * by + cz * bz))
+    d2 = (-(ax * cx + ay * cy), -(bx * ax + by * ay), -(cx * bx + cy * by))
+    ang = np.concatenate([np.arctan2(area2, d) for d in d3])
+    fan_ang = np.concatenate([np.arctan2(np.abs(a_xy), d) for d in d2])
+    corner = np.concatenate((i0, i1, i2))
     m = len(cloud)
-    acc = np.zeros((m, 3))
-    fan = np.zeros(m)
-    for c, (a, b, d) in enumerate(((p0, p1, p2), (p1, p2, p0), (p2, p0, p1))):
-        ang = _angles(a, b, d)
-        for j in range(3):
-            acc[:, j] += np.bincount(s[:, c], weights=ang * n[:, j], minlength=m)
-        fan += np.bincount(s[:, c], weights=_angles(a[:, :2], b[:, :2], d[:, :2]), minlength=m)
+    acc = np.column_stack([np.bincount(corner, weights=ang * np.tile(c * inv, 3), minlength=m)
+                           for c in (nx, ny, nz)])
+    fan = np.bincount(corner, weights=fan_ang, minlength=m)
     open_fan = fan < 2 * np.pi - 1e-3
     return _unit(acc), open_fan
 
@@ -343,6 +355,21 @@ class _Notes:
     mesh_failed: list = field(default_factory=list)
 
 
+_CUBIC_SUPPORT = 60      # neighbours a cubic probe fit aims at (4 per term is where its ridge lets go)
+
+
+def _shape_free_noise(real: np.ndarray, tree: cKDTree, probe: np.ndarray, rho: float,
+                      radius: float) -> float:
+    """Median residual of a cubic fit at the probes over a disc holding about `_CUBIC_SUPPORT`
+    points (density `rho` per mm^2). A quadric over 1.5 mm leaves the third-order shape of a short
+    wave (0.005 mm on a 2 mm / 20 mm wave) as residual, which is no noise; rounding to 0.001 mm
+    leaves 0.0003 mm rms. Noise does not shrink with a higher-order fit, shape does: the smaller of
+    the two residuals bounds the noise."""
+    rc = float(np.clip(np.sqrt(_CUBIC_SUPPORT / (np.pi * max(rho, 1e-6))), radius, 4.0 * radius))
+    f = _quadric_fit(real, tree, probe, rc, cubic=True, residuals=True)
+    return float(np.median(f.rms))
+
+
 def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, layer: int,
                    notes: _Notes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normals, open-fan flags and standing-up flags (`walls.standing`) of one non-planar layer's
@@ -382,9 +409,11 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
         probe = real[np.linspace(0, nr - 1, min(nr, 300)).astype(np.int64)]
         pf = _quadric_fit(real, rtree, probe, max(r, 1.5), residuals=True)
         noise = float(np.median(pf.rms))
+        rho = float(np.median(pf.count)) / (np.pi * max(r, 1.5) ** 2)
+        if noise > opts.noise_switch_mm:
+            noise = min(noise, _shape_free_noise(real, rtree, probe, rho, r))
         if noise > opts.noise_switch_mm:
             use_fit = True
-            rho = float(np.median(pf.count)) / (np.pi * max(r, 1.5) ** 2)
             # slope noise of a quadric disc fit ~ 2 sigma / (r^2 sqrt(pi rho)); the cubic fit used
             # here (wide discs would bend the slope by third-order terms) needs ~1.67 x that radius
             want = 1.67 * np.sqrt(2 * noise / (opts.noise_slope_rad * np.sqrt(np.pi * rho)))
@@ -541,7 +570,7 @@ def seed_normals(tp: Toolpath) -> Normals:
         p = xyz[sel]
         first, inv = _unique_xy(p)
         q = p[first]
-        s = _triangulate(q[:, :2]) if len(q) >= 3 else None
+        s = _triangulate(q[:, :2], shear=False) if len(q) >= 3 else None
         if s is None:
             continue
         if li >= 0:

@@ -36,7 +36,7 @@ Choices a user may need to know:
   feeds become speeds from the move's part-frame length; G94 switches back.
 - Klipper macro lines (a multi-letter word first) are skipped with one summary warning;
   SET_GCODE_OFFSET Z= / Z_ADJUST= shift the Z of the following moves. G4 dwells are kept in
-  Toolpath.dwell_s (seconds after the move before them). With no M82/M83 command anywhere but
+  Toolpath.dwell_s (seconds after the move before them; planner.dwell makes them waits). With no M82/M83 command anywhere but
   "M83" inside a header comment (a lost newline), E is read as relative, with a warning.
 - Not interpreted: firmware retraction (G10/G11: the travels around them carry no E anyway), tool
   changes (T, no tool offsets), G2/G3 turn counts (P), G2/G3 outside the XY plane (an error),
@@ -754,8 +754,8 @@ class _Reader:
             dwell_s = np.zeros(r_line.size)
             np.add.at(dwell_s, at, self.dwell_s)
             warn.append(f"G4 dwells: {self.dwell_line.size} ({float(self.dwell_s.sum()):.3g} s in "
-                        f"all, first at line {int(self.dwell_line[0])}) recorded; the timed plan "
-                        f"does not wait for them yet")
+                        f"all, first at line {int(self.dwell_line[0])}): the robot stands still for "
+                        f"them in the timed plan")
         warn.extend(self._macro_warnings())
         warn.extend(self.notes)
         if self.machine is not None and not rot_cols:

@@ -12,6 +12,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from . import dwell
 from . import kinematics as kin
 from .atomic import StagedOutputs
 from .cell import Cell, load_cell
@@ -256,14 +257,18 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     reduction = None
     if orep.unreachable_count == 0 and crep.unresolved_count == 0:
         t = time.perf_counter()
+        stand = dwell.standing_seconds(tp, traj)     # G4 dwells: where the robot stands
+        traj = dwell.split_runs(traj, stand)
         traj, reduction = reduce_points(traj, opts.reduce)
         stage_s["reduce"] = time.perf_counter() - t
         t = time.perf_counter()
         limits, travel = timing_setup(cell, opts)
         try:
             traj, timing = time_trajectory(traj, limits, travel, solver=opts.timing_solver,
-                                           progress=bar("timing"))
-            traj, timing = _lift_travels(traj, timing, cell, opts, crep, limits, travel)
+                                           progress=bar("timing"),
+                                           stand_s=dwell.stand_rows(traj, stand))
+            traj, timing = _lift_travels(traj, timing, cell, opts, crep, limits, travel, stand)
+            traj, timing = dwell.insert_waits(traj, timing, stand)
         except InfeasiblePlan as e:
             # the path is reachable but a move between runs is not: same outcome as unreachable
             # points (exit 3, report, no RAPID), with the reason in the report
@@ -302,7 +307,7 @@ def _collision_stage(traj: Trajectory, cell: Cell, opts: PlanOptions):
     return traj, crep
 
 
-def _lift_travels(traj, timing, cell, opts, crep, limits, travel):
+def _lift_travels(traj, timing, cell, opts, crep, limits, travel, stand=None):
     """Travels whose tool body comes under the clearance fly again, higher (twice at most)."""
     from dataclasses import replace as _replace
     from .collision import final_clearance
@@ -318,9 +323,11 @@ def _lift_travels(traj, timing, cell, opts, crep, limits, travel):
             break
         lift += c.clearance_mm - float(short.min()) + 1.0
         crep.travel_lift_mm = lift
-        traj, timing = time_trajectory(_untimed(traj), limits,
+        traj = _untimed(traj)
+        traj, timing = time_trajectory(traj, limits,
                                        _replace(travel, clearance_m=lift * 1e-3),
-                                       solver=opts.timing_solver)
+                                       solver=opts.timing_solver,
+                                       stand_s=dwell.stand_rows(traj, stand))
     return traj, timing
 
 
@@ -390,10 +397,11 @@ def build_plan_report(res: PlanResult, deterministic: bool = True):
     metrics = {"normal_corrections": int(res.normals.corrected),
                "layers": int(res.toolpath.n_layers), "runs": int(res.toolpath.n_runs),
                "orient": orient}
-    dwell = res.toolpath.dwell_s
-    if dwell is not None:
-        # G4 waits the G-code asks for; the timed plan (cycle_time_s) does not include them yet
-        metrics["dwells"] = {"rows": int(np.count_nonzero(dwell)), "total_s": float(dwell.sum())}
+    g4 = res.toolpath.dwell_s
+    if g4 is not None:
+        # G4 waits the G-code asks for; waited_s: those the timed plan stands for (in cycle_time_s)
+        metrics["dwells"] = {"rows": int(np.count_nonzero(g4)), "total_s": float(g4.sum()),
+                             "waited_s": float(res.timing.dwell_s) if res.timing else 0.0}
     if res.collision is not None:
         metrics["collision"] = collision_metrics(res.collision)
         unreachable = list(unreachable) + list(res.collision.unresolved)

@@ -11,6 +11,8 @@ Which instruction a row gets (row i's segment arrives at row i from row i-1; row
   lowering onto a run's first point) are Cartesian: `MoveL`; all other travel rows are the
   timing stage's joint-space transfer: `MoveAbsJ` to a jointtarget. `cartesian_travel`
   overrides the rule.
+- a G4 dwell's standstill row (`Trajectory.dwell_s`, `planner.dwell`): `WaitTime \\InPos` for
+  its time, so the robot has finished the move before (a `fine` row) when the wait starts;
 - zones: `fine` wherever the plan stands still (planned TCP speed 0: run ends and starts the
   timing did not chain, the ends of rest-to-rest travel moves) and at the last row, `zone` /
   `travel_zone` elsewhere. A zone larger than half the adjacent segment is reduced by the
@@ -749,6 +751,12 @@ def _render_rows(traj: Trajectory, conf: np.ndarray, names: dict, extruder: str,
     fmt = ("%s    MoveAbsJ [[%.4f,%.4f,%.4f,%.4f,%.4f,%.4f]," + EAX + "], %s\\T:=%.*f, %s, " +
            names["tool"] + ";\n\0")
     text[j] = _format_rows(fmt, cols)
+    if traj.dwell_s is not None:
+        # a G4 dwell: the row is a copy of the standstill before it; \InPos lets the time count
+        # only once the robot stands (the motion finished), so no zone rounds into the wait
+        w = np.flatnonzero(np.asarray(traj.dwell_s) > 0)
+        w = w[w > 0]
+        text[w] = _format_rows("%s    WaitTime \\InPos, %.*f;\n\0", [pre[w], T_prec[w], T[w]])
     d0 = ",".join(f"{c:.4f}" for c in deg[0] + 0.0)
     text[0] = (f"    MoveAbsJ [[{d0}],{EAX}], {opts['start_speed']}, fine, {names['tool']};\n")
 

@@ -438,6 +438,7 @@ SIGNATURES: dict[str, tuple[int, set, set]] = {
     "UNLOAD": (1, {"FILE"}, {"ERRIFCHANGED", "SAVE"}),
     "TPWRITE": (1, {"NUM", "BOOL", "POS", "ORIENT", "DNUM"}, set()),
     "EXIT": (0, set(), set()),
+    "WAITTIME": (1, set(), {"INPOS"}),
     "RAISE": (0, set(), set()),
 }
 # functions a program may call, with their argument count
@@ -456,7 +457,7 @@ PREDEFINED |= {f"V{v}" for v in (5, 10, 20, 30, 40, 50, 60, 80, 100, 150, 200, 3
 @dataclass
 class RapidMoves:
     """Every move the program commands, in execution order."""
-    instr: np.ndarray        # (N,) str: MoveL, TriggL, MoveAbsJ
+    instr: np.ndarray        # (N,) str: MoveL, TriggL, MoveAbsJ, WaitTime (a G4 dwell: no target)
     xyz_mm: np.ndarray       # (N, 3) robtarget position (nan for MoveAbsJ)
     quat_wxyz: np.ndarray    # (N, 4) robtarget orientation (nan for MoveAbsJ)
     conf: np.ndarray         # (N, 4) int confdata (0 for MoveAbsJ)
@@ -931,6 +932,17 @@ class _Runner:
         req, opt = self._req(st, env), self._opt(st, env)
         raw = [a.value for a in st.args if a.name is None]
         self._record(file, st, env, "MoveAbsJ", req[0], raw[1], raw[2], raw[3], opt, np.nan)
+
+    def _i_waittime(self, file, st, env):
+        # a G4 dwell: a row of its own (time = the wait, no target), so rows stay one per target
+        t = float(self._req(st, env)[0])
+        if not t >= 0:
+            self.problems.append(f"{file}:{st.line}: WaitTime needs a time >= 0, got {t}")
+        ao = self.io.get(self.ao_sig, np.nan) if self.ao_sig else np.nan
+        do = self.io.get(self.do_sig, np.nan) if self.do_sig else np.nan
+        inpos = "INPOS" in self._opt(st, env)
+        self.rows.append(("WaitTime", None, None, None, None, t, "", "inpos" if inpos else "",
+                          "", "", ao, do, np.nan, self.modules[file].name, st.line))
 
     def _i_triggl(self, file, st, env):
         req, opt = self._req(st, env), self._opt(st, env)

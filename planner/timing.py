@@ -264,6 +264,7 @@ class TimingReport:
     # 2 % slower than the planned speed although the plan holds the feed at that corner (see
     # _zone_slow_length); not part of within_tol_fraction, which is measured on the programmed path
     zone_slow_fraction: float = 0.0
+    dwell_s: float = 0.0               # G4 waits standing still (in cycle_s; planner.dwell)
 
     @property
     def chained_travels(self) -> int:
@@ -1725,7 +1726,8 @@ def _tilt_deg(quat: np.ndarray) -> np.ndarray:
 
 def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec | None = None, *,
                     solver: str = "reachability", keep_profile: bool = False,
-                    progress: Progress = None) -> tuple[Trajectory, TimingReport]:
+                    progress: Progress = None,
+                    stand_s: np.ndarray | None = None) -> tuple[Trajectory, TimingReport]:
     """Time the orient stage's trajectory: TOPP-RA on every extrusion run, Cartesian travel between.
 
     Input rows: each run's start point (the non-extruding row before its first extruding row)
@@ -1733,7 +1735,8 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
     dropped: the travel between runs is planned here. Returns the timed trajectory (t_s, v_m_s,
     e_rate_mm_s filled; travel rows inserted) and the report. `travel` is required when there is
     more than one run. Short travels that need no lift are chained (see the module notes): no
-    rows are inserted for them, and the robot does not stop there.
+    rows are inserted for them, and the robot does not stop there. `stand_s` (M,) marks rows
+    where the robot must stand (G4 dwells, `planner.dwell`): no travel touching one is chained.
     """
     M = len(traj)
     firsts, lasts = _find_runs(traj)
@@ -1749,6 +1752,8 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
     if n_runs > 1:
         rows0, run0, _ = _run_rows(firsts, lasts)
         cand = _chain_candidates(traj, lasts[:-1], firsts[1:] - 1, travel)
+        if stand_s is not None:         # a dwell: the robot stands at that run end or start point
+            cand = cand & (stand_s[lasts[:-1]] <= 0) & (stand_s[firsts[1:] - 1] <= 0)
         cand, chain_feed = _chain_joints(traj, lasts[:-1], firsts[1:] - 1, cand, travel, limits)
         if travel.min_move_s > 0:
             hop = np.linalg.norm(traj.xyz_m[firsts[1:] - 1] - traj.xyz_m[lasts[:-1]], axis=1)

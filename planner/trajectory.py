@@ -48,6 +48,7 @@ class Trajectory:
     t_s: np.ndarray | None = None          # (M,) time at the target, strictly increasing
     v_m_s: np.ndarray | None = None        # (M,) TCP speed at the target
     e_rate_mm_s: np.ndarray | None = None  # (M,) filament feed rate on the arriving segment
+    dwell_s: np.ndarray | None = None      # (M,) G4 wait ending at this standstill row (copy of the row before)
 
     def __len__(self) -> int:
         return int(self.xyz_m.shape[0])

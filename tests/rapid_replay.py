@@ -5,9 +5,10 @@ would run them, and records what the robot and the extruder do.
 What it knows: `ConfL`, `SingArea`, `SetAO` / `SetDO`, `IF CSpeedOverride() <> N THEN ... ENDIF`
 with `TPWrite` and `EXIT`, `TriggIO` (`\\Start`, `\\AOp`, `\\DOp`), `TriggSpeed`, `StartLoad
 \\Dynamic`, `WaitLoad`, `UnLoad`, late-bound calls `%"proc"%`, `MoveL`, `TriggL` (with `\\T2`),
-`MoveAbsJ`, string data (`CONST string`), and a PROC's ERROR section (kept, not run). The robot
-stands after a move whose zone is `fine`; any other zone means the next move is blended into it
-while the program runs ahead, so a loader instruction there happens while the robot moves.
+`MoveAbsJ`, `WaitTime` (a row of its own; the robot stands after `\\InPos`), string data
+(`CONST string`), and a PROC's ERROR section (kept, not run). The robot stands after a move
+whose zone is `fine`; any other zone means the next move is blended into it while the program
+runs ahead, so a loader instruction there happens while the robot moves.
 """
 from __future__ import annotations
 
@@ -173,6 +174,14 @@ def replay(files: dict[str, str], ao_signal: str, do_signal: str = "",
                 execute(owner[0], owner[0].procs[proc])
             elif ln.startswith(("MoveL ", "TriggL ", "MoveAbsJ ")):
                 move(mod, ln)
+            elif ln.startswith("WaitTime "):
+                # WaitTime \InPos: the robot finishes its motion, then stands for the time
+                m = re.fullmatch(rf"WaitTime (\\InPos, )?({_NUM});", ln)
+                assert m, f"{mod.file}: WaitTime not understood: {ln}"
+                out.moves.append(Move("WaitTime", None, None, None, None, float(m.group(2)),
+                                      "fine" if m.group(1) else "", st["ao"], st["do"],
+                                      st["scale"], st["confl"], mod.name))
+                st["standing"] = bool(m.group(1))
             else:
                 raise AssertionError(f"{mod.file}: the replay does not know: {ln}")
 

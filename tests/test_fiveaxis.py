@@ -197,14 +197,15 @@ def test_example_cli_writes_five_axis_file_that_plans(tmp_path, capsys):
     truth = tmp_path / "truth.csv"
     assert main(["-q", "example", str(g), "--machine", "head_table", "--inverse-time",
                  "--size", "16", "--normals-csv", str(truth)]) == 0
-    # a cooling dwell at each layer change: recorded and reported (not yet waited for)
+    # a cooling dwell at each layer change: recorded, reported and waited for
     g.write_text(g.read_text().replace("; move to next layer", "G4 P1500\n; move to next layer"))
     assert main(["-q", "plan", str(g), "--machine", "head_table", "-o", str(tmp_path / "o"),
                  "--no-rapid"]) == 0
     import json
     rep = json.loads((tmp_path / "o" / "ex5_report.json").read_text())
     layers = g.read_text().count("; move to next layer")
-    assert rep["metrics"]["dwells"] == {"rows": layers, "total_s": 1.5 * layers}
+    assert rep["metrics"]["dwells"] == {"rows": layers, "total_s": 1.5 * layers,
+                                        "waited_s": 1.5 * layers}
 
     def load(p):
         with open(p) as fh:

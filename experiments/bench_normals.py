@@ -85,7 +85,8 @@ def main() -> None:
           f"point, method {a.method})")
     print(f"total:   {read_s + normals_s:.2f} s")
     if plain_s is not None:
-        print(f"plain:   {plain_s:.2f} s (CPU {cpu['plain']:.2f} s; per-layer Delaunay normals alone, seed_normals)")
+        print(f"plain:   {plain_s:.2f} s (CPU {cpu['plain']:.2f} s; per-layer Delaunay normals alone, "
+              f"seed_normals)")
         ratio = (read_s + normals_s) / plain_s
         print(f"bar:     read + normals / plain = {ratio:.2f} (<= 1: {'ok' if ratio <= 1 else 'NOT met'})")
     print(f"check:   interior mean {s['interior']['mean']:.3f} deg, max {s['interior']['max']:.2f}; "

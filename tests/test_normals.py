@@ -281,9 +281,12 @@ def test_real_sheet_prints_keep_their_sheet_normals(name):
     assert not a.planar_layer.all()
 
 
-def test_cam_part_in_one_layer_is_built_from_beneath():
-    """The CAM-written part of this file lands in one layer comment: its passes stack up inside
-    that layer, so it is no sheet; its beads are directed from the passes beneath them."""
+def test_cam_part_in_one_layer_is_split_into_sheet_passes():
+    """The CAM-written part of this file lands in one layer comment: its curved layers stack up
+    inside that layer. Split into passes (a run over an earlier run of its pass starts the next),
+    the raster passes are sheets again and keep sheet normals; the passes that stand (contours on
+    the flanks) are directed from beneath. The normals then turn little from point to point along
+    the beads (taken all as walls: 8.9 deg at the median)."""
     from planner.gcode import read_gcode
     src = PUBLIC / "prusaslicer_support_plus_nxcam_nonplanar.gcode"
     if not src.exists():
@@ -292,12 +295,17 @@ def test_cam_part_in_one_layer_is_built_from_beneath():
     nr = estimate_normals(tp)
     assert np.isfinite(nr.normal).all()
     assert np.allclose(np.linalg.norm(nr.normal, axis=1), 1.0, atol=1e-9)
+    assert (nr.normal[:, 2] > 0).all()
     lay = tp.layer[np.minimum(nr.rows + 1, len(tp) - 1)]
     lay = np.where(tp.extrude[nr.rows], tp.layer[nr.rows], lay)
     last = lay == lay.max()
-    assert last.sum() > 50000 and nr.wall[last].mean() > 0.9
-    assert (nr.normal[nr.wall, 2] > 0).all()
-    assert any("walls or spirals" in w for w in nr.warnings)
+    assert last.sum() > 50000
+    assert any("stacked sheets" in w and "passes" in w for w in nr.warnings)
+    assert 0.1 < nr.wall[last].mean() < 0.5
+    n, r = nr.normal, nr.rows
+    along = (tp.run[r[1:]] == tp.run[r[:-1]]) & tp.extrude[r[1:]] & tp.extrude[r[:-1]] & last[1:]
+    turn = np.degrees(np.arccos(np.clip(np.sum(n[1:] * n[:-1], axis=1), -1, 1)))[along]
+    assert np.median(turn) < 5.0
 
 
 _WAVE_W = 2 * np.pi / 20.0
@@ -339,3 +347,21 @@ def test_clean_short_wave_raises_no_noise_alarm_and_noisy_one_does(short_wave):
     assert sigma is not None and 0.007 <= sigma <= 0.013, nn.warnings
     s = score_normals(noisy, nn.rows, nn.normal).summary()["interior"]
     assert s["mean"] <= 0.3, s
+
+
+def test_stacked_sheets_under_one_layer_comment_get_their_sheet_normals():
+    """Two curved layers of a dome written under one layer comment (as a CAM system does): the
+    layer stands up as a whole, its passes are sheets, and their normals are the exact ones."""
+    from dataclasses import replace
+    part = make_part("sphere", "square", size_mm=30.0, n_base=1, n_nonplanar=2)
+    tp = part.to_toolpath()
+    top = np.flatnonzero(part.nonplanar_layer)
+    assert top.size == 2
+    merged = replace(tp, layer=np.where(tp.layer == top[1], top[0], tp.layer).astype(tp.layer.dtype))
+    nr = estimate_normals(merged)
+    assert any("stacked sheets" in w and "2 passes" in w for w in nr.warnings), nr.warnings
+    assert not nr.wall.any()
+    s = score_normals(part, nr.rows, nr.normal).summary()
+    ref = score_normals(part, *(lambda x: (x.rows, x.normal))(estimate_normals(tp))).summary()
+    assert s["interior"]["mean"] <= ref["interior"]["mean"] + 0.01
+    assert s["interior"]["max"] <= 2 * ref["interior"]["max"] + 0.1

@@ -31,7 +31,8 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from ..progress import Progress
 from ..toolpath import Toolpath
-from .walls import WALL_LAYER_SHARE, deposition_on_walls, layer_standing, wall_points
+from .passes import split_passes
+from .walls import STEEP_NZ, WALL_LAYER_SHARE, deposition_on_walls, layer_standing, wall_points
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -77,20 +78,21 @@ def _point_layer(tp: Toolpath, rows: np.ndarray) -> np.ndarray:
     return np.where(tp.extrude[rows], tp.layer[rows], tp.layer[nxt])
 
 
-def _resample(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
-    """Points strictly inside segments a->b, at most `step` apart (estimation only)."""
+def _resample(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points strictly inside segments a->b, at most `step` apart (estimation only), and the
+    segment of each."""
     if step <= 0 or len(a) == 0:
-        return np.empty((0, 3))
+        return np.empty((0, 3)), np.empty(0, np.int64)
     n = np.floor(np.linalg.norm(b - a, axis=1) / step - 1e-9).astype(np.int64)
     n = np.maximum(n, 0)
     tot = int(n.sum())
     if tot == 0:
-        return np.empty((0, 3))
+        return np.empty((0, 3)), np.empty(0, np.int64)
     seg = np.repeat(np.arange(len(a)), n)
     first = np.repeat(np.cumsum(n) - n, n)
     k = np.arange(tot) - first + 1
     t = (k / (n[seg] + 1))[:, None]
-    return a[seg] + t * (b[seg] - a[seg])
+    return a[seg] + t * (b[seg] - a[seg]), seg
 
 
 def _unique_xy(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -353,6 +355,7 @@ class _Notes:
     walls: list = field(default_factory=list)
     outliers: list = field(default_factory=list)
     mesh_failed: list = field(default_factory=list)
+    passes: list = field(default_factory=list)     # (layer, passes) of layers split into sheets
 
 
 _CUBIC_SUPPORT = 60      # neighbours a cubic probe fit aims at (4 per term is where its ridge lets go)
@@ -370,10 +373,45 @@ def _shape_free_noise(real: np.ndarray, tree: cKDTree, probe: np.ndarray, rho: f
     return float(np.median(f.rms))
 
 
+@dataclass(frozen=True)
+class _LayerRuns:
+    """Which extrusion run the layer's points, estimation points and segments belong to."""
+    point: np.ndarray       # (n,) run of each point (a start point: the run it starts)
+    extra: np.ndarray       # (e,) run of each estimation point
+    seg_a: np.ndarray       # (s, 3) extrusion segments of the layer, start ...
+    seg_b: np.ndarray       # (s, 3) ... and end
+    seg: np.ndarray         # (s,) their run
+
+
+def _by_passes(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, layer: int, notes: _Notes,
+               runs: _LayerRuns) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A wall-looking layer of stacked sheets (`passes`), each pass estimated as a layer of its
+    own; None when the layer is one pass."""
+    ids = np.unique(runs.seg)
+    pass_of = split_passes(runs.seg_a, runs.seg_b, runs.seg)
+    if pass_of.max() == 0:
+        return None
+    look = lambda r: pass_of[np.clip(np.searchsorted(ids, r), 0, ids.size - 1)]   # noqa: E731
+    p_pt, p_ex = look(runs.point), look(runs.extra)
+    normal = np.empty((len(pts), 3))
+    open_fan = np.zeros(len(pts), bool)
+    stands = np.zeros(len(pts), bool)
+    for p in np.unique(p_pt).tolist():
+        m = p_pt == p
+        n_p, o_p, s_p = _layer_normals(pts[m], extra[p_ex == p], opts, layer, notes)
+        # stands, for a layer of passes: the pass is a wall (as `walls.wall_points` decides per
+        # layer); a sheet pass keeps its sheet normals but for steep points
+        normal[m], open_fan[m], stands[m] = n_p, o_p, s_p.mean() > WALL_LAYER_SHARE
+    notes.passes.append((layer, int(pass_of.max()) + 1))
+    return normal, open_fan, stands
+
+
 def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, layer: int,
-                   notes: _Notes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   notes: _Notes, runs: _LayerRuns | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normals, open-fan flags and standing-up flags (`walls.standing`) of one non-planar layer's
-    points `pts` (+ `extra` estimation points)."""
+    points `pts` (+ `extra` estimation points); with `runs`, a layer that stands up is first
+    split into passes that may each be a sheet."""
     # one point per XY position over the points and the resampled ones together: retraced lines
     # (ironing, repeated passes) would otherwise stack coincident estimation points, which Qhull
     # drops and which zero the neighbour spacing; at a shared position the real point is kept
@@ -399,6 +437,9 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
         return f.normal[inv], np.ones(len(pts), dtype=bool), np.ones(len(pts), dtype=bool)
     stands = layer_standing(cloud, tree, real)[inv] if opts.walls else np.zeros(len(pts), dtype=bool)
     if stands.mean() > WALL_LAYER_SHARE:
+        split = _by_passes(pts, extra, opts, layer, notes, runs) if runs is not None else None
+        if split is not None:
+            return split
         # a wall layer: the walls stage gives every point its direction, no sheet to estimate
         return np.tile(UP, (len(pts), 1)), np.ones(len(pts), dtype=bool), stands
     use_fit = opts.method == "fit"
@@ -412,6 +453,11 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
         rho = float(np.median(pf.count)) / (np.pi * max(r, 1.5) ** 2)
         if noise > opts.noise_switch_mm:
             noise = min(noise, _shape_free_noise(real, rtree, probe, rho, r))
+        if noise > opts.noise_switch_mm and runs is not None:
+            # sheets stacked a layer apart read as noise of half a layer: passes first
+            split = _by_passes(pts, extra, opts, layer, notes, runs)
+            if split is not None:
+                return split
         if noise > opts.noise_switch_mm:
             use_fit = True
             # slope noise of a quadric disc fit ~ 2 sigma / (r^2 sqrt(pi rho)); the cubic fit used
@@ -488,9 +534,14 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         li, sel = job
         p = xyz[sel]
         ss = seg[sorder[sbounds[li + 1]:sbounds[li + 2]]]
-        extra = _resample(tp.xyz_mm[ss - 1], tp.xyz_mm[ss], opts.resample_mm)
+        extra, e_seg = _resample(tp.xyz_mm[ss - 1], tp.xyz_mm[ss], opts.resample_mm)
         own = _Notes()   # per layer, merged in layer order: the warnings stay deterministic
-        n_l, o_l, st_l = _layer_normals(p, extra, opts, li, own)
+        runs = None
+        if opts.walls and len(ss):
+            r = rows[sel]
+            pt_run = np.where(tp.extrude[r], tp.run[r], tp.run[np.minimum(r + 1, len(tp) - 1)])
+            runs = _LayerRuns(pt_run, tp.run[ss][e_seg], tp.xyz_mm[ss - 1], tp.xyz_mm[ss], tp.run[ss])
+        n_l, o_l, st_l = _layer_normals(p, extra, opts, li, own, runs)
         c = 0
         if opts.verify:
             n_l, c1 = _verify(p, n_l, opts.verify_dot)
@@ -508,7 +559,7 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
             outline[sel] = o_l
             stands[sel] = st_l
             corrected += c
-            for name in ("degenerate", "noisy", "outliers", "mesh_failed"):
+            for name in ("degenerate", "noisy", "outliers", "mesh_failed", "passes"):
                 getattr(notes, name).extend(getattr(own, name))
             done += len(sel)
             if progress:
@@ -521,6 +572,9 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         for _, sel in jobs:
             nonplanar_pt[sel] = True
         wall = wall_points(lay, nonplanar_pt, normal, stands, n_layers)
+        if notes.passes:      # layers split into passes: wall passes, and steep points elsewhere
+            split = np.isin(lay, [x[0] for x in notes.passes])
+            wall[split] = stands[split] | (normal[split, 2] < STEEP_NZ)
         if wall.any():
             d_wall, defined, lonely = deposition_on_walls(tp, rows, wall)
             at = np.flatnonzero(wall)[defined]
@@ -535,13 +589,18 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
                       if walls_lonely else "")
         warnings.append(f"normals: layers {_ranges(notes.walls)}: walls or spirals ({int(wall.sum()):,} points): "
                         f"deposition direction from the point beneath{extra_note}")
+    if notes.passes:
+        warnings.append(f"normals: layers {_ranges([x[0] for x in notes.passes])}: stacked sheets under "
+                        f"one layer comment, estimated as {sum(x[1] for x in notes.passes):,} passes "
+                        f"(a run over an earlier one of its pass starts the next)")
     if notes.degenerate:
-        warnings.append(f"normals: layers {_ranges(notes.degenerate)}: points on a single line (or fewer "
-                        f"than 3): normals from neighbours along the line")
+        warnings.append(f"normals: layers {_ranges(sorted(set(notes.degenerate)))}: points on a single "
+                        f"line (or fewer than 3): normals from neighbours along the line")
     if notes.mesh_failed:
-        warnings.append(f"normals: layers {_ranges(notes.mesh_failed)}: triangulation failed, local fit used")
+        warnings.append(f"normals: layers {_ranges(sorted(set(notes.mesh_failed)))}: triangulation "
+                        f"failed, local fit used")
     if notes.noisy:
-        ls = [x[0] for x in notes.noisy]
+        ls = sorted(set(x[0] for x in notes.noisy))
         sig = max(x[1] for x in notes.noisy)
         rad = max(x[2] for x in notes.noisy)
         warnings.append(f"normals: layers {_ranges(ls)}: z noise up to {sig:.3f} mm, local fit over "

@@ -367,9 +367,13 @@ def _shape_free_noise(real: np.ndarray, tree: cKDTree, probe: np.ndarray, rho: f
     points (density `rho` per mm^2). A quadric over 1.5 mm leaves the third-order shape of a short
     wave (0.005 mm on a 2 mm / 20 mm wave) as residual, which is no noise; rounding to 0.001 mm
     leaves 0.0003 mm rms. Noise does not shrink with a higher-order fit, shape does: the smaller of
-    the two residuals bounds the noise."""
-    rc = float(np.clip(np.sqrt(_CUBIC_SUPPORT / (np.pi * max(rho, 1e-6))), radius, 4.0 * radius))
-    f = _quadric_fit(real, tree, probe, rc, cubic=True, residuals=True)
+    the two residuals bounds the noise. Where the points are too sparse for that disc to stay
+    within two fit radii (long segments, as on the fork's tops) the cubic would span more shape
+    than the quadric: inf, the quadric's figure stands."""
+    rc = float(np.sqrt(_CUBIC_SUPPORT / (np.pi * max(rho, 1e-6))))
+    if rc > 2.0 * radius:
+        return float("inf")
+    f = _quadric_fit(real, tree, probe, max(rc, radius), cubic=True, residuals=True)
     return float(np.median(f.rms))
 
 

@@ -457,8 +457,9 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
         rho = float(np.median(pf.count)) / (np.pi * max(r, 1.5) ** 2)
         if noise > opts.noise_switch_mm:
             noise = min(noise, _shape_free_noise(real, rtree, probe, rho, r))
-        if noise > opts.noise_switch_mm and runs is not None:
-            # sheets stacked a layer apart read as noise of half a layer: passes first
+        if noise > opts.noise_switch_mm and runs is not None and stands.any():
+            # sheets stacked a layer apart read as noise of half a layer, and some of their
+            # points stand over others (noise alone does not): passes first
             split = _by_passes(pts, extra, opts, layer, notes, runs)
             if split is not None:
                 return split

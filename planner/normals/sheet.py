@@ -13,7 +13,10 @@ Method "fit" fits a quadric height field over `fit_radius_mm` around every point
 neighbours, weighted least squares, batched solves); it averages z noise away. With the default
 "delaunay" a layer whose measured z roughness exceeds `noise_switch_mm` switches to the fit, with a
 radius chosen from the measured noise and point density (a warning says so); a wide fit is solved
-once per cell of a quarter radius.
+once per cell of a quarter radius. The roughness is the smaller residual of a quadric over 1.5 mm
+and a cubic over about 60 points: the surface's own shape shrinks with the order, noise does not.
+A layer of several runs that stands up (walls) or reads as noisy with points over others is first
+split into passes (`passes`): stacked sheets under one layer comment, each estimated on its own.
 
 The seed's two corrections are options: `verify` (chords to the nearest x / y neighbours must be
 perpendicular to the normal, else the neighbours' mean normal) and `border_mm` (normals within this

@@ -103,3 +103,20 @@ def test_rapid_waits_in_position(plans, tmp_path):
     waits = [m for m in run.moves if m.instr == "WaitTime"]
     assert [m.t_s for m in waits] == pytest.approx([0.8, 2.0])
     assert all(not (m.ao > 0) and not (m.do > 0) for m in waits)
+
+
+def test_dwells_before_the_first_move_and_after_the_last(tmp_path):
+    """A heating wait before anything moves is stood at the first run's start point (where the
+    approach comes down); a wait after the last bead at its end, before the lift off."""
+    g = tmp_path / "ends.gcode"
+    g.write_text(HEAD + "G4 S5 ; heat\n" + LAYER0 + REST0 + "G4 P1000\n")
+    res = plan_gcode(g)
+    tr = res.trajectory
+    w = np.flatnonzero(tr.dwell_s > 0)
+    assert tr.dwell_s[w].tolist() == pytest.approx([5.0, 1.0])
+    text = g.read_text()
+    lines = res.toolpath.line[tr.source_row[w - 1]].tolist()
+    assert lines == [_line_of(text, "G1 X100 Y100 F7800"), _line_of(text, "G1 X100 Y101 E2.95")]
+    assert tr.extrude[w[0] + 1] and w[1] > np.flatnonzero(tr.extrude)[-1]
+    assert res.timing.dwell_s == pytest.approx(6.0)
+    assert res.timing.cycle_s == pytest.approx(float(tr.t_s[-1] - tr.t_s[0]))

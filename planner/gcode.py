@@ -246,6 +246,25 @@ def _first_malformed(buf: bytes, rs: np.ndarray, re_: np.ndarray) -> int:
 _COMMENT_RE = re.compile(rb"\([^)\n]*\)?|[;*][^\n]*")
 
 
+def _strip_comments(block: bytes, a: np.ndarray, nl: np.ndarray) -> bytes:
+    """block with every comment blanked: `;` or `*` (checksum) to the end of the line, `( )`.
+    Without parentheses this is a mask over the bytes (the regex substitution costs a fifth of the
+    reading on slicer files, which comment every line); lengths, so positions, stay."""
+    if b"(" in block:
+        return _COMMENT_RE.sub(b" ", block)
+    starts = np.flatnonzero((a == 59) | (a == 42))
+    if starts.size == 0:
+        return block
+    line = np.searchsorted(nl, starts)
+    first = starts[np.concatenate(([True], line[1:] != line[:-1]))]
+    ends = np.append(nl, a.size)[np.searchsorted(nl, first)]   # one per line: no repeats
+    edge = np.zeros(a.size + 1, np.int8)
+    edge[first] = 1
+    edge[ends] -= 1                                        # a line's newline ends its comment
+    inside = np.cumsum(edge[:-1], dtype=np.int8).view(bool)   # 0 or 1: one comment per line
+    return np.where(inside, np.uint8(32), a).tobytes()
+
+
 def _bad_word(block: bytes, pos: int) -> str:
     """Message for the malformed word that starts with the letter at pos."""
     m = re.match(rb"[A-Za-z]([^\s;(*]{0,24})", block[pos:pos + 26])
@@ -317,7 +336,7 @@ class _Reader:
                                  l0 + int(np.searchsorted(nl_raw, first)) + 1)
 
         # the code: comments out, upper case, blanks as ' '; byte positions below are in this text
-        text = _COMMENT_RE.sub(b" ", block)
+        text = _strip_comments(block, a, nl_raw)
         code = np.frombuffer(text.translate(_CODE_TABLE), dtype=np.uint8)
         nl = np.flatnonzero(code == 10)
         line_len = np.diff(nl, prepend=-1)

@@ -248,26 +248,32 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     traj, orep = plan_orientation(tp, nr, cell, opts.orient, progress=bar("orient"))
     stage_s["orient"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    traj, crep = _collision_stage(traj, cell, opts)
-    stage_s["collision"] = time.perf_counter() - t
-
     timing = None
     travel_problem = None
     reduction = None
-    if orep.unreachable_count == 0 and crep.unresolved_count == 0:
+    clear = None
+    # collision after the point reduction: the beads come from every point, the checks and the
+    # avoidance run on the targets the robot is sent to (a fifth of the rows on a sliced part)
+    full = traj
+    if orep.unreachable_count == 0:
         t = time.perf_counter()
         stand = dwell.standing_seconds(tp, traj)     # G4 dwells: where the robot stands
         traj = dwell.split_runs(traj, stand)
         traj, reduction = reduce_points(traj, opts.reduce)
         stage_s["reduce"] = time.perf_counter() - t
+    t = time.perf_counter()
+    traj, crep, part = _collision_stage(traj, cell, opts, full)
+    stage_s["collision"] = time.perf_counter() - t
+
+    if orep.unreachable_count == 0 and crep.unresolved_count == 0:
         t = time.perf_counter()
         limits, travel = timing_setup(cell, opts)
         try:
             traj, timing = time_trajectory(traj, limits, travel, solver=opts.timing_solver,
                                            progress=bar("timing"),
                                            stand_s=dwell.stand_rows(traj, stand))
-            traj, timing = _lift_travels(traj, timing, cell, opts, crep, limits, travel, stand)
+            traj, timing, clear = _lift_travels(traj, timing, cell, opts, crep, limits, travel,
+                                                part, stand)
             traj, timing = dwell.insert_waits(traj, timing, stand)
         except InfeasiblePlan as e:
             # the path is reachable but a move between runs is not: same outcome as unreachable
@@ -281,7 +287,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
                              int(tp.line[traj.source_row[row]])) from e
         stage_s["timing"] = time.perf_counter() - t
     t = time.perf_counter()
-    clear = _final_clearance(traj, cell, opts, crep)
+    clear = _final_clearance(traj, cell, opts, crep, part, clear)
     stage_s["collision"] += time.perf_counter() - t
     return PlanResult(gcode=Path(gcode), options=opts, toolpath=tp, normals=nr, cell=cell,
                       trajectory=traj, orient=orep, timing=timing, stage_s=stage_s,
@@ -292,8 +298,12 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
 
 # ---- collision (planner/collision): a stage of its own between orientation and timing ----------
 
-def _collision_stage(traj: Trajectory, cell: Cell, opts: PlanOptions):
+def _collision_stage(traj: Trajectory, cell: Cell, opts: PlanOptions,
+                     full: Trajectory | None = None):
+    """Check and avoidance on traj; `full`: the unreduced trajectory traj was reduced from (its
+    every point lays the part)."""
     from .collision import check_and_avoid
+    from .collision.stage import printed_part
     o = opts.orient
     lo = cell.robot.lower_rad + np.radians(o.joint_margin_deg)
     hi = cell.robot.upper_rad - np.radians(o.joint_margin_deg)
@@ -301,25 +311,29 @@ def _collision_stage(traj: Trajectory, cell: Cell, opts: PlanOptions):
 
     def joint_ok(q):
         return np.all((q >= lo) & (q <= hi), axis=1) & (np.abs(q[:, 4]) >= wrist)
-    traj, crep, _ = check_and_avoid(traj, cell, opts.collision,
-                                    lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
-                                    o.max_tilt_deg, joint_ok)
-    return traj, crep
+    part = None
+    if full is not None and full is not traj and opts.collision.enabled and cell.tool.collision:
+        part = printed_part(full, opts.collision)
+    traj, crep, _, part = check_and_avoid(traj, cell, opts.collision,
+                                          lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
+                                          o.max_tilt_deg, joint_ok, part)
+    return traj, crep, part
 
 
-def _lift_travels(traj, timing, cell, opts, crep, limits, travel, stand=None):
-    """Travels whose tool body comes under the clearance fly again, higher (twice at most)."""
+def _lift_travels(traj, timing, cell, opts, crep, limits, travel, part, stand=None):
+    """Travels whose tool body comes under the clearance fly again, higher (twice at most);
+    also returns the clearance of the trajectory returned (None if not measured)."""
     from dataclasses import replace as _replace
     from .collision import final_clearance
     c = opts.collision
     if not c.enabled or not cell.tool.collision:
-        return traj, timing
+        return traj, timing, None
     lift = opts.lift_mm
-    for _ in range(2):
-        clear = final_clearance(traj, cell, c)
+    for attempt in range(3):
+        clear = final_clearance(traj, cell, c, part)
         travel_rows = traj.source_row < 0
         short = clear.distance_m[travel_rows] * 1e3
-        if not short.size or short.min() >= c.clearance_mm:
+        if attempt == 2 or not short.size or short.min() >= c.clearance_mm:
             break
         lift += c.clearance_mm - float(short.min()) + 1.0
         crep.travel_lift_mm = lift
@@ -328,7 +342,7 @@ def _lift_travels(traj, timing, cell, opts, crep, limits, travel, stand=None):
                                        _replace(travel, clearance_m=lift * 1e-3),
                                        solver=opts.timing_solver,
                                        stand_s=dwell.stand_rows(traj, stand))
-    return traj, timing
+    return traj, timing, clear
 
 
 def _untimed(traj: Trajectory) -> Trajectory:
@@ -341,10 +355,15 @@ def _untimed(traj: Trajectory) -> Trajectory:
     return Trajectory(**fields)
 
 
-def _final_clearance(traj, cell, opts, crep):
-    from .collision import final_clearance, summarise
-    clear = final_clearance(traj, cell, opts.collision)
-    summarise(crep, traj, clear)
+def _final_clearance(traj, cell, opts, crep, part, clear=None):
+    from .collision import final_clearance, summarise, tool_shapes
+    from .collision.robot import link_clearance
+    if clear is None or len(clear.distance_m) != len(traj):
+        clear = final_clearance(traj, cell, opts.collision, part)
+    if clear is not None:
+        shapes = tool_shapes(cell, opts.collision)
+        summarise(crep, traj, clear, shapes.names,
+                  link_clearance(cell, traj.q_rad, (traj.xyz_m, traj.quat_wxyz, shapes.whole)))
     return clear
 
 

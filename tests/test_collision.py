@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import collision_parts as cp  # noqa: E402
 
 from planner.cell import load_cell, load_tool  # noqa: E402
-from planner.collision import (CollisionOptions, TimeForest, bead_samples, clearance,  # noqa: E402
+from planner.collision import (CollisionOptions, bead_samples, build_grid, clearance,  # noqa: E402
                                tool_shapes)
 from planner.collision.stage import printing_rows  # noqa: E402
 from planner.errors import InputError  # noqa: E402
@@ -122,7 +122,7 @@ def test_clearance_matches_brute_force_on_random_poses(dome):
     opts = CollisionOptions()
     shapes = tool_shapes(cell, opts)
     beads = bead_samples(traj)
-    forest = TimeForest(beads, block=256)     # small blocks: several trees per query
+    grid = build_grid(beads)
     rng = np.random.default_rng(7)
     cap = 3.0e-3
     K = 16
@@ -137,7 +137,7 @@ def test_clearance_matches_brute_force_on_random_poses(dome):
     quat = matrix_to_quat(Rm)
     xyz = traj.xyz_m[rows] + rng.uniform(0.5e-3, 4e-3, (K, 1)) * [0, 0, 1]
     printing = np.zeros(K, bool)              # whole tool, cone tip included
-    got = clearance(xyz, quat, rows, printing, shapes, beads, forest, cap).distance_m
+    got = clearance(xyz, quat, rows, printing, shapes, grid, cap).distance_m
     want = np.array([_brute(shapes.whole, shapes.names, xyz[k], quat[k], beads, rows[k], cap)
                      for k in range(K)])
     near = (want > 0) & (want < cap - 1e-4)
@@ -153,13 +153,13 @@ def test_clearance_matches_brute_force_on_random_poses(dome):
 def test_dome_meeting_the_bed_plans_without_touching_it(dome):
     cell, traj = dome
     opts = PlanOptions(collision=CollisionOptions(enabled=True, clearance_mm=0.0))
-    out, rep = _collision_stage(traj, cell, opts)
+    out, rep, _ = _collision_stage(traj, cell, opts)
     assert rep.under_before_mm["min"] < -1.0          # the plain plan drives into the bed
     assert rep.unresolved_count == 0 and rep.points_moved > 0
     shapes = tool_shapes(cell, opts.collision)
     beads = bead_samples(out)
     c = clearance(out.xyz_m, out.quat_wxyz, np.arange(len(out)), printing_rows(out), shapes,
-                  beads, TimeForest(beads), 1e-3)
+                  build_grid(beads), 1e-3)
     assert c.distance_m.min() >= -1e-9
     assert np.all(out.tilt_deg <= 40 + 1e-6)
 
@@ -181,7 +181,7 @@ def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
     tfile.write_text(tool)
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "planner", "-q", "plan", str(gcode), "-o", str(out),
-                        "--tool", str(tfile), "--collision", "--clearance", "2.5"],
+                        "--tool", str(tfile), "--clearance", "2.5"],   # checks on by default
                        capture_output=True,
                        text=True)
     assert r.returncode == 3, r.stderr
@@ -191,6 +191,7 @@ def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
     assert pts and all(p["reason"] == "collision" for p in pts)
     assert all(" vs " in p["what"] and p["clearance_mm"] < 2.5 for p in pts)
     assert not list(out.glob("*.mod"))
+    assert rep["metrics"]["collision"]["enabled"] and rep["metrics"]["collision"]["checked"]
     clear = (out / "flat_clearance.csv").read_text().splitlines()
     traj_rows = (out / "flat_traj.csv").read_text().splitlines()
     assert clear[0] == "clearance" and len(clear) == len(traj_rows)
@@ -204,3 +205,93 @@ def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
     assert rep["metrics"]["collision"]["enabled"] is False
     assert "not checked" in (out / "flat_report.html").read_text()
     assert not (out / "flat_clearance.csv").exists()
+
+
+def test_robot_link_capsules_to_the_bed_match_dense_samples():
+    """The link clearance (golden-section minimum along each capsule axis) against the slab
+    distance of 4,001 points along every link, over random joint positions: within 1 um; some
+    positions put a link through the table (negative), and the report carries the minimum."""
+    from planner.collision.robot import LINKS, link_clearance
+    from planner.kinematics import inv_pose, joint_frames
+    cell = load_cell()
+    assert len(cell.robot.link_radius_m) == 3
+    rng = np.random.default_rng(3)
+    q = rng.uniform(cell.robot.lower_rad, cell.robot.upper_rad, (400, 6))
+    got = link_clearance(cell, q, cap_m=10.0).distance_m
+    F = joint_frames(cell.robot, q)
+    T = inv_pose(cell.wobj)
+    p = F[:, :, :3, 3] @ T[:3, :3].T + T[:3, 3]
+    half = np.array(cell.area_mm) * 0.5e-3
+    want = np.full(len(q), np.inf)
+    t = np.linspace(0.0, 1.0, 4001)[None, :, None]
+    for _, i, j, k in LINKS:
+        pts = p[:, i, None] + t * (p[:, j, None] - p[:, i, None])
+        dx = np.maximum(np.abs(pts[..., 0]) - half[0], 0.0)
+        dy = np.maximum(np.abs(pts[..., 1]) - half[1], 0.0)
+        up = np.maximum(pts[..., 2], 0.0)
+        want = np.minimum(want, np.sqrt(dx * dx + dy * dy + up * up).min(axis=1)
+                          - cell.robot.link_radius_m[k])
+    assert np.abs(got - want).max() < 1e-6
+    assert (want < 0).sum() >= 10 and (want > 0.1).sum() >= 100
+
+
+def test_short_hops_at_print_height_count_as_printing():
+    """A travel of 0.4 mm to the next line at print height keeps the tip slice excluded (the
+    nozzle may brush the bead it just laid, as on any printer that does not lift for a hop); a
+    travel 10 mm long does not."""
+    from planner.trajectory import Trajectory
+    x = np.r_[np.arange(0, 5.0, 1.0), [4.0, 4.0], np.arange(4.0, -1, -1.0),
+              np.arange(0.5, 10.0, 0.5)] * 1e-3
+    y = np.r_[np.zeros(5), [0.2e-3, 0.4e-3], np.full(5, 0.4e-3), np.full(19, 5e-3)]
+    n = len(x)
+    extrude = np.r_[np.ones(5, bool), [False, False], np.ones(5, bool), np.zeros(19, bool)]
+    extrude[0] = False
+    z = np.zeros(n)
+    traj = Trajectory(xyz_m=np.c_[x, y, z], quat_wxyz=np.tile([0.0, 1.0, 0.0, 0.0], (n, 1)),
+                      normal=np.tile([0.0, 0.0, 1.0], (n, 1)), tilt_deg=np.zeros(n),
+                      q_rad=np.zeros((n, 6)), extrude=extrude, layer=np.zeros(n, np.int32),
+                      run=np.zeros(n, np.int32), feed_m_s=np.full(n, 0.02),
+                      e_per_m=np.where(extrude, 30.0, 0.0), source_row=np.arange(n),
+                      branch=np.zeros(n, np.int32), unreachable=np.zeros(n, np.int8))
+    p = printing_rows(traj, 1.5)
+    assert p[5] and p[6]                      # the 0.4 mm hop between the two lines
+    assert not p[-10:].any()                  # far along the 10 mm travel
+    assert not printing_rows(traj, 0.0)[5]
+
+
+def test_forearm_against_the_tool_matches_dense_samples():
+    """Elbow and forearm capsules against the tool's shapes (poses from FK): the golden-section
+    minimum along each link (the forearm stopping short of the wrist centre) against 2,001
+    points per link, within 1 um; a wrist bent far puts the extruder near the forearm."""
+    from planner.collision.robot import LINKS, TOOL_LINKS, link_clearance, wrist_cut
+    from planner.collision.shapes import signed_distance
+    from planner.kinematics import inv_pose, joint_frames, quat_to_matrix
+    from planner.pipeline import tcp_fk
+    cell = load_cell()
+    shapes = tool_shapes(cell, CollisionOptions())
+    rng = np.random.default_rng(5)
+    q = rng.uniform(cell.robot.lower_rad, cell.robot.upper_rad, (150, 6))
+    xyz, quat = tcp_fk(cell, q)
+    got = link_clearance(cell, q, (xyz, quat, shapes.whole), cap_m=10.0)
+    F = joint_frames(cell.robot, q)
+    T = inv_pose(cell.wobj)
+    p = F[:, :, :3, 3] @ T[:3, :3].T + T[:3, 3]
+    R = quat_to_matrix(quat).reshape(-1, 3, 3)
+    a = np.stack([p[:, i] for _, i, _, _ in LINKS], axis=1)
+    b = wrist_cut(a, np.stack([p[:, j] for _, _, j, _ in LINKS], axis=1),
+                  np.array([cell.robot.link_radius_m[k] for *_, k in LINKS]))
+    t = np.linspace(0.0, 1.0, 2001)[None, :, None]
+    want = np.full(len(q), np.inf)
+    for n, (name, i, j, k) in enumerate(LINKS):
+        if name not in TOOL_LINKS:
+            continue
+        pts = a[:, n, None] + t * (b[:, n, None] - a[:, n, None])
+        local = np.einsum("nji,nmj->nmi", R, pts - xyz[:, None])
+        for prim in shapes.whole:
+            d = signed_distance(prim, (local - prim.position_m) @ prim.rotation).min(axis=1)
+            want = np.minimum(want, d - cell.robot.link_radius_m[k])
+    tool_rows = got.against >= 0
+    assert tool_rows.sum() >= 5
+    assert np.abs(got.distance_m[tool_rows] - want[tool_rows]).max() < 1e-6
+    assert np.all(got.distance_m <= want + 1e-9)
+    assert " vs " in got.describe(int(np.flatnonzero(tool_rows)[0]))

@@ -36,7 +36,7 @@ Choices a user may need to know:
   feeds become speeds from the move's part-frame length; G94 switches back.
 - Klipper macro lines (a multi-letter word first) are skipped with one summary warning;
   SET_GCODE_OFFSET Z= / Z_ADJUST= shift the Z of the following moves. G4 dwells are kept in
-  Toolpath.dwell_s (seconds after the move before them). With no M82/M83 command anywhere but
+  Toolpath.dwell_s (seconds after the move before them; planner.dwell makes them waits). With no M82/M83 command anywhere but
   "M83" inside a header comment (a lost newline), E is read as relative, with a warning.
 - Firmware retraction: G10 (without P: with P it sets tool offsets or temperatures) and G11 are
   kept in Toolpath.firmware_retract (+1 a retraction, -1 a prime after the move before them);
@@ -251,6 +251,25 @@ def _first_malformed(buf: bytes, rs: np.ndarray, re_: np.ndarray) -> int:
 _COMMENT_RE = re.compile(rb"\([^)\n]*\)?|[;*][^\n]*")
 
 
+def _strip_comments(block: bytes, a: np.ndarray, nl: np.ndarray) -> bytes:
+    """block with every comment blanked: `;` or `*` (checksum) to the end of the line, `( )`.
+    Without parentheses this is a mask over the bytes (the regex substitution costs a fifth of the
+    reading on slicer files, which comment every line); lengths, so positions, stay."""
+    if b"(" in block:
+        return _COMMENT_RE.sub(b" ", block)
+    starts = np.flatnonzero((a == 59) | (a == 42))
+    if starts.size == 0:
+        return block
+    line = np.searchsorted(nl, starts)
+    first = starts[np.concatenate(([True], line[1:] != line[:-1]))]
+    ends = np.append(nl, a.size)[np.searchsorted(nl, first)]   # one per line: no repeats
+    edge = np.zeros(a.size + 1, np.int8)
+    edge[first] = 1
+    edge[ends] -= 1                                        # a line's newline ends its comment
+    inside = np.cumsum(edge[:-1], dtype=np.int8).view(bool)   # 0 or 1: one comment per line
+    return np.where(inside, np.uint8(32), a).tobytes()
+
+
 def _bad_word(block: bytes, pos: int) -> str:
     """Message for the malformed word that starts with the letter at pos."""
     m = re.match(rb"[A-Za-z]([^\s;(*]{0,24})", block[pos:pos + 26])
@@ -322,7 +341,7 @@ class _Reader:
                                  l0 + int(np.searchsorted(nl_raw, first)) + 1)
 
         # the code: comments out, upper case, blanks as ' '; byte positions below are in this text
-        text = _COMMENT_RE.sub(b" ", block)
+        text = _strip_comments(block, a, nl_raw)
         code = np.frombuffer(text.translate(_CODE_TABLE), dtype=np.uint8)
         nl = np.flatnonzero(code == 10)
         line_len = np.diff(nl, prepend=-1)
@@ -764,8 +783,8 @@ class _Reader:
             dwell_s = np.zeros(r_line.size)
             np.add.at(dwell_s, at, self.dwell_s)
             warn.append(f"G4 dwells: {self.dwell_line.size} ({float(self.dwell_s.sum()):.3g} s in "
-                        f"all, first at line {int(self.dwell_line[0])}) recorded; the timed plan "
-                        f"does not wait for them yet")
+                        f"all, first at line {int(self.dwell_line[0])}): the robot stands still for "
+                        f"them in the timed plan")
         firmware = None
         if self.fw_line.size:
             # the firmware retracts / primes where the last move before it ended

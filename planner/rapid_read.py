@@ -923,18 +923,6 @@ class _Runner:
                           str(speed), str(zone), str(tool), wobj, ao, do,
                           scale, self.modules[file].name, st.line))
 
-    def _i_waittime(self, file, st, env):
-        """A wait: a step of its own (instr WaitTime, no target) with its time and the outputs
-        during it, so that the steps' times add up to the program's."""
-        t = self._req(st, env)[0]
-        if not (isinstance(t, float) and t >= 0):
-            self.problems.append(f"{file}:{st.line}: WaitTime needs a time >= 0, got {t}")
-            return
-        ao = self.io.get(self.ao_sig, np.nan) if self.ao_sig else np.nan
-        do = self.io.get(self.do_sig, np.nan) if self.do_sig else np.nan
-        self.rows.append(("WaitTime", None, None, None, None, t, "", "", "", "", ao, do, np.nan,
-                          self.modules[file].name, st.line))
-
     def _i_movel(self, file, st, env):
         req, opt = self._req(st, env), self._opt(st, env)
         raw = [a.value for a in st.args if a.name is None]
@@ -944,6 +932,20 @@ class _Runner:
         req, opt = self._req(st, env), self._opt(st, env)
         raw = [a.value for a in st.args if a.name is None]
         self._record(file, st, env, "MoveAbsJ", req[0], raw[1], raw[2], raw[3], opt, np.nan)
+
+    def _i_waittime(self, file, st, env):
+        """A wait (a G4 dwell, a retract or prime at standstill): a step of its own (instr
+        WaitTime, no target; zone "inpos" after \\InPos) with its time and the outputs during it,
+        so that the steps' times add up to the program's."""
+        t = self._req(st, env)[0]
+        if not (isinstance(t, float) and t >= 0):
+            self.problems.append(f"{file}:{st.line}: WaitTime needs a time >= 0, got {t}")
+            return
+        ao = self.io.get(self.ao_sig, np.nan) if self.ao_sig else np.nan
+        do = self.io.get(self.do_sig, np.nan) if self.do_sig else np.nan
+        inpos = "INPOS" in self._opt(st, env)
+        self.rows.append(("WaitTime", None, None, None, None, t, "", "inpos" if inpos else "",
+                          "", "", ao, do, np.nan, self.modules[file].name, st.line))
 
     def _i_triggl(self, file, st, env):
         req, opt = self._req(st, env), self._opt(st, env)

@@ -159,13 +159,16 @@ def replay(files: dict[str, str], ao_signal: str, do_signal: str = "",
                 elif sig == do_signal and ln.startswith("SetDO"):
                     st["do"] = float(val)
             elif ln.startswith("WaitTime "):
-                m = re.match(rf"WaitTime \\InPos, ({_NUM});", ln)
+                # WaitTime \InPos: the robot finishes its motion, then stands for the time
+                m = re.fullmatch(rf"WaitTime (\\InPos, )?({_NUM});", ln)
+                assert m, f"{mod.file}: WaitTime not understood: {ln}"
                 if not st["standing"]:
                     out.waits_while_moving.append(len(out.moves))
-                out.moves.append(Move("WaitTime", None, None, None, None, float(m.group(1)),
-                                      "", st["ao"], st["do"], st["scale"], st["confl"], mod.name,
-                                      dict(signals)))
-                st["clock"] += float(m.group(1))
+                out.moves.append(Move("WaitTime", None, None, None, None, float(m.group(2)),
+                                      "fine" if m.group(1) else "", st["ao"], st["do"],
+                                      st["scale"], st["confl"], mod.name, dict(signals)))
+                st["clock"] += float(m.group(2))
+                st["standing"] = st["standing"] or bool(m.group(1))
             elif ln.startswith("TriggIO "):
                 m = re.match(rf"TriggIO (\w+), 0(\\Start)?\\(AOp|DOp):=(\w+), ({_NUM});", ln)
                 trig[m.group(1)] = ("io", m.group(4), float(m.group(5)), bool(m.group(2)))

@@ -13,7 +13,10 @@ Method "fit" fits a quadric height field over `fit_radius_mm` around every point
 neighbours, weighted least squares, batched solves); it averages z noise away. With the default
 "delaunay" a layer whose measured z roughness exceeds `noise_switch_mm` switches to the fit, with a
 radius chosen from the measured noise and point density (a warning says so); a wide fit is solved
-once per cell of a quarter radius.
+once per cell of a quarter radius. The roughness is the smaller residual of a quadric over 1.5 mm
+and a cubic over about 60 points: the surface's own shape shrinks with the order, noise does not.
+A layer of several runs that stands up (walls) or reads as noisy with points over others is first
+split into passes (`passes`): stacked sheets under one layer comment, each estimated on its own.
 
 The seed's two corrections are options: `verify` (chords to the nearest x / y neighbours must be
 perpendicular to the normal, else the neighbours' mean normal) and `border_mm` (normals within this
@@ -31,7 +34,8 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from ..progress import Progress
 from ..toolpath import Toolpath
-from .walls import WALL_LAYER_SHARE, deposition_on_walls, layer_standing, wall_points
+from .passes import split_passes
+from .walls import STEEP_NZ, WALL_LAYER_SHARE, deposition_on_walls, layer_standing, wall_points
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -77,20 +81,21 @@ def _point_layer(tp: Toolpath, rows: np.ndarray) -> np.ndarray:
     return np.where(tp.extrude[rows], tp.layer[rows], tp.layer[nxt])
 
 
-def _resample(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
-    """Points strictly inside segments a->b, at most `step` apart (estimation only)."""
+def _resample(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points strictly inside segments a->b, at most `step` apart (estimation only), and the
+    segment of each."""
     if step <= 0 or len(a) == 0:
-        return np.empty((0, 3))
+        return np.empty((0, 3)), np.empty(0, np.int64)
     n = np.floor(np.linalg.norm(b - a, axis=1) / step - 1e-9).astype(np.int64)
     n = np.maximum(n, 0)
     tot = int(n.sum())
     if tot == 0:
-        return np.empty((0, 3))
+        return np.empty((0, 3)), np.empty(0, np.int64)
     seg = np.repeat(np.arange(len(a)), n)
     first = np.repeat(np.cumsum(n) - n, n)
     k = np.arange(tot) - first + 1
     t = (k / (n[seg] + 1))[:, None]
-    return a[seg] + t * (b[seg] - a[seg])
+    return a[seg] + t * (b[seg] - a[seg]), seg
 
 
 def _unique_xy(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -252,19 +257,22 @@ def _fit_at_centres(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius:
 
 # ---- Delaunay vertex normals -----------------------------------------------------------------------
 
-def _angles(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
-    """Angle at p0 of triangles (p0, p1, p2); works for 2-D and 3-D points."""
-    a, b = p1 - p0, p2 - p0
-    if a.shape[1] == 2:
-        cr = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
-    else:
-        cr = np.linalg.norm(np.cross(a, b), axis=1)
-    return np.arctan2(cr, np.sum(a * b, axis=1))
+_SHEAR = 1e-7       # 0.00001 mm across 100 mm: far below the files' 0.001 mm
 
 
-def _triangulate(xy: np.ndarray) -> np.ndarray | None:
+def _triangulate(xy: np.ndarray, shear: bool = True) -> np.ndarray | None:
+    """XY Delaunay triangles. Sliced layers are rasters: the corners of their quads lie on circles,
+    and Qhull spends about a third of its time on those ties, then splits each quad either way. A
+    tiny shear breaks every tie the same way (the quad's shorter diagonal after the shear), which is
+    faster and gives smoother vertex normals; the triangles keep the true points."""
     try:
-        return Delaunay(xy - xy.mean(axis=0)).simplices
+        c = xy - xy.mean(axis=0)
+        if not shear:
+            return Delaunay(c).simplices
+        c = c + _SHEAR * np.column_stack((c[:, 1], 0.5 * c[:, 0]))
+        # fed in 5 mm strips (the same triangles: no ties are left), Qhull runs 15-20 % faster
+        order = np.lexsort((c[:, 1], np.floor(c[:, 0] / 5.0)))
+        return order[Delaunay(c[order]).simplices]
     except (QhullError, ValueError):
         return None
 
@@ -274,23 +282,35 @@ def _mesh_normals(cloud: np.ndarray, opts: NormalOptions) -> tuple[np.ndarray, n
     s = _triangulate(cloud[:, :2])
     if s is None:
         return None
-    p0, p1, p2 = cloud[s[:, 0]], cloud[s[:, 1]], cloud[s[:, 2]]
-    e2 = np.stack([np.sum((b[:, :2] - a[:, :2]) ** 2, axis=1) for a, b in ((p0, p1), (p1, p2), (p2, p0))], 1)
-    longest2 = e2.max(axis=1)
-    a_xy = (p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0])
+    # per-component 1-D arrays: reductions along a short second axis are numpy's slow case
+    x, y, z = (np.ascontiguousarray(cloud[:, j]) for j in range(3))
+    i0, i1, i2 = s[:, 0], s[:, 1], s[:, 2]
+    ax, ay = x[i1] - x[i0], y[i1] - y[i0]        # edge p0 -> p1
+    bx, by = x[i2] - x[i1], y[i2] - y[i1]        # edge p1 -> p2
+    cx, cy = x[i0] - x[i2], y[i0] - y[i2]        # edge p2 -> p0
+    longest2 = np.maximum(np.maximum(ax * ax + ay * ay, bx * bx + by * by), cx * cx + cy * cy)
+    a_xy = -(ax * cy - ay * cx)                  # (p1 - p0) x (p2 - p0), z: twice the XY area
     max_edge = max(opts.max_edge_widths * opts.line_width_mm, 1.5 * opts.resample_mm)
-    keep = (longest2 <= max_edge**2) & (np.abs(a_xy) >= opts.min_quality * longest2)
-    s, p0, p1, p2 = s[keep], p0[keep], p1[keep], p2[keep]
-    n = np.cross(p1 - p0, p2 - p0)
-    n = _unit(n * np.where(n[:, 2] < 0, -1.0, 1.0)[:, None])    # a height field's top faces up
+    keep = np.flatnonzero((longest2 <= max_edge**2) & (np.abs(a_xy) >= opts.min_quality * longest2))
+    i0, i1, i2 = i0[keep], i1[keep], i2[keep]
+    ax, ay, bx, by, cx, cy, a_xy = ax[keep], ay[keep], bx[keep], by[keep], cx[keep], cy[keep], a_xy[keep]
+    az, bz = z[i1] - z[i0], z[i2] - z[i1]
+    cz = -(az + bz)
+    # normal (p1 - p0) x (p2 - p0), turned up (a height field's top faces up)
+    up = np.where(a_xy < 0, -1.0, 1.0)
+    nx, ny, nz = -(ay * cz - az * cy) * up, -(az * cx - ax * cz) * up, a_xy * up
+    area2 = np.sqrt(nx * nx + ny * ny + nz * nz)
+    inv = 1.0 / np.where(area2 > 0, area2, 1.0)
+    # the angle at each corner: both edges there share the triangle's |cross| (twice its area)
+    d3 = (-(ax * cx + ay * cy + az * cz), -(bx * ax + by * ay + bz * az), -(cx * bx + cy * by + cz * bz))
+    d2 = (-(ax * cx + ay * cy), -(bx * ax + by * ay), -(cx * bx + cy * by))
+    ang = np.concatenate([np.arctan2(area2, d) for d in d3])
+    fan_ang = np.concatenate([np.arctan2(np.abs(a_xy), d) for d in d2])
+    corner = np.concatenate((i0, i1, i2))
     m = len(cloud)
-    acc = np.zeros((m, 3))
-    fan = np.zeros(m)
-    for c, (a, b, d) in enumerate(((p0, p1, p2), (p1, p2, p0), (p2, p0, p1))):
-        ang = _angles(a, b, d)
-        for j in range(3):
-            acc[:, j] += np.bincount(s[:, c], weights=ang * n[:, j], minlength=m)
-        fan += np.bincount(s[:, c], weights=_angles(a[:, :2], b[:, :2], d[:, :2]), minlength=m)
+    acc = np.column_stack([np.bincount(corner, weights=ang * np.tile(c * inv, 3), minlength=m)
+                           for c in (nx, ny, nz)])
+    fan = np.bincount(corner, weights=fan_ang, minlength=m)
     open_fan = fan < 2 * np.pi - 1e-3
     return _unit(acc), open_fan
 
@@ -341,12 +361,67 @@ class _Notes:
     walls: list = field(default_factory=list)
     outliers: list = field(default_factory=list)
     mesh_failed: list = field(default_factory=list)
+    passes: list = field(default_factory=list)     # (layer, passes) of layers split into sheets
+
+
+_CUBIC_SUPPORT = 60      # neighbours a cubic probe fit aims at (4 per term is where its ridge lets go)
+
+
+def _shape_free_noise(real: np.ndarray, tree: cKDTree, probe: np.ndarray, rho: float,
+                      radius: float) -> float:
+    """Median residual of a cubic fit at the probes over a disc holding about `_CUBIC_SUPPORT`
+    points (density `rho` per mm^2). A quadric over 1.5 mm leaves the third-order shape of a short
+    wave (0.005 mm on a 2 mm / 20 mm wave) as residual, which is no noise; rounding to 0.001 mm
+    leaves 0.0003 mm rms. Noise does not shrink with a higher-order fit, shape does: the smaller of
+    the two residuals bounds the noise. Where the points are too sparse for that disc to stay
+    within two fit radii (long segments, as on the fork's tops) the cubic would span more shape
+    than the quadric: inf, the quadric's figure stands."""
+    rc = float(np.sqrt(_CUBIC_SUPPORT / (np.pi * max(rho, 1e-6))))
+    if rc > 2.0 * radius:
+        return float("inf")
+    f = _quadric_fit(real, tree, probe, max(rc, radius), cubic=True, residuals=True)
+    return float(np.median(f.rms))
+
+
+@dataclass(frozen=True)
+class _LayerRuns:
+    """Which extrusion run the layer's points, estimation points and segments belong to."""
+    point: np.ndarray       # (n,) run of each point (a start point: the run it starts)
+    extra: np.ndarray       # (e,) run of each estimation point
+    seg_a: np.ndarray       # (s, 3) extrusion segments of the layer, start ...
+    seg_b: np.ndarray       # (s, 3) ... and end
+    seg: np.ndarray         # (s,) their run
+
+
+def _by_passes(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, layer: int, notes: _Notes,
+               runs: _LayerRuns) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A wall-looking layer of stacked sheets (`passes`), each pass estimated as a layer of its
+    own; None when the layer is one pass."""
+    ids = np.unique(runs.seg)
+    pass_of = split_passes(runs.seg_a, runs.seg_b, runs.seg)
+    if pass_of.max() == 0:
+        return None
+    look = lambda r: pass_of[np.clip(np.searchsorted(ids, r), 0, ids.size - 1)]   # noqa: E731
+    p_pt, p_ex = look(runs.point), look(runs.extra)
+    normal = np.empty((len(pts), 3))
+    open_fan = np.zeros(len(pts), bool)
+    stands = np.zeros(len(pts), bool)
+    for p in np.unique(p_pt).tolist():
+        m = p_pt == p
+        n_p, o_p, s_p = _layer_normals(pts[m], extra[p_ex == p], opts, layer, notes)
+        # stands, for a layer of passes: the pass is a wall (as `walls.wall_points` decides per
+        # layer); a sheet pass keeps its sheet normals but for steep points
+        normal[m], open_fan[m], stands[m] = n_p, o_p, s_p.mean() > WALL_LAYER_SHARE
+    notes.passes.append((layer, int(pass_of.max()) + 1))
+    return normal, open_fan, stands
 
 
 def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, layer: int,
-                   notes: _Notes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   notes: _Notes, runs: _LayerRuns | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normals, open-fan flags and standing-up flags (`walls.standing`) of one non-planar layer's
-    points `pts` (+ `extra` estimation points)."""
+    points `pts` (+ `extra` estimation points); with `runs`, a layer that stands up is first
+    split into passes that may each be a sheet."""
     # one point per XY position over the points and the resampled ones together: retraced lines
     # (ironing, repeated passes) would otherwise stack coincident estimation points, which Qhull
     # drops and which zero the neighbour spacing; at a shared position the real point is kept
@@ -372,6 +447,9 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
         return f.normal[inv], np.ones(len(pts), dtype=bool), np.ones(len(pts), dtype=bool)
     stands = layer_standing(cloud, tree, real)[inv] if opts.walls else np.zeros(len(pts), dtype=bool)
     if stands.mean() > WALL_LAYER_SHARE:
+        split = _by_passes(pts, extra, opts, layer, notes, runs) if runs is not None else None
+        if split is not None:
+            return split
         # a wall layer: the walls stage gives every point its direction, no sheet to estimate
         return np.tile(UP, (len(pts), 1)), np.ones(len(pts), dtype=bool), stands
     use_fit = opts.method == "fit"
@@ -382,9 +460,17 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
         probe = real[np.linspace(0, nr - 1, min(nr, 300)).astype(np.int64)]
         pf = _quadric_fit(real, rtree, probe, max(r, 1.5), residuals=True)
         noise = float(np.median(pf.rms))
+        rho = float(np.median(pf.count)) / (np.pi * max(r, 1.5) ** 2)
+        if noise > opts.noise_switch_mm:
+            noise = min(noise, _shape_free_noise(real, rtree, probe, rho, r))
+        if noise > opts.noise_switch_mm and runs is not None and stands.any():
+            # sheets stacked a layer apart read as noise of half a layer, and some of their
+            # points stand over others (noise alone does not): passes first
+            split = _by_passes(pts, extra, opts, layer, notes, runs)
+            if split is not None:
+                return split
         if noise > opts.noise_switch_mm:
             use_fit = True
-            rho = float(np.median(pf.count)) / (np.pi * max(r, 1.5) ** 2)
             # slope noise of a quadric disc fit ~ 2 sigma / (r^2 sqrt(pi rho)); the cubic fit used
             # here (wide discs would bend the slope by third-order terms) needs ~1.67 x that radius
             want = 1.67 * np.sqrt(2 * noise / (opts.noise_slope_rad * np.sqrt(np.pi * rho)))
@@ -459,9 +545,14 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         li, sel = job
         p = xyz[sel]
         ss = seg[sorder[sbounds[li + 1]:sbounds[li + 2]]]
-        extra = _resample(tp.xyz_mm[ss - 1], tp.xyz_mm[ss], opts.resample_mm)
+        extra, e_seg = _resample(tp.xyz_mm[ss - 1], tp.xyz_mm[ss], opts.resample_mm)
         own = _Notes()   # per layer, merged in layer order: the warnings stay deterministic
-        n_l, o_l, st_l = _layer_normals(p, extra, opts, li, own)
+        runs = None
+        if opts.walls and len(ss):
+            r = rows[sel]
+            pt_run = np.where(tp.extrude[r], tp.run[r], tp.run[np.minimum(r + 1, len(tp) - 1)])
+            runs = _LayerRuns(pt_run, tp.run[ss][e_seg], tp.xyz_mm[ss - 1], tp.xyz_mm[ss], tp.run[ss])
+        n_l, o_l, st_l = _layer_normals(p, extra, opts, li, own, runs)
         c = 0
         if opts.verify:
             n_l, c1 = _verify(p, n_l, opts.verify_dot)
@@ -479,7 +570,7 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
             outline[sel] = o_l
             stands[sel] = st_l
             corrected += c
-            for name in ("degenerate", "noisy", "outliers", "mesh_failed"):
+            for name in ("degenerate", "noisy", "outliers", "mesh_failed", "passes"):
                 getattr(notes, name).extend(getattr(own, name))
             done += len(sel)
             if progress:
@@ -492,6 +583,9 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         for _, sel in jobs:
             nonplanar_pt[sel] = True
         wall = wall_points(lay, nonplanar_pt, normal, stands, n_layers)
+        if notes.passes:      # layers split into passes: wall passes, and steep points elsewhere
+            split = np.isin(lay, [x[0] for x in notes.passes])
+            wall[split] = stands[split] | (normal[split, 2] < STEEP_NZ)
         if wall.any():
             d_wall, defined, lonely = deposition_on_walls(tp, rows, wall)
             at = np.flatnonzero(wall)[defined]
@@ -506,13 +600,18 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
                       if walls_lonely else "")
         warnings.append(f"normals: layers {_ranges(notes.walls)}: walls or spirals ({int(wall.sum()):,} points): "
                         f"deposition direction from the point beneath{extra_note}")
+    if notes.passes:
+        warnings.append(f"normals: layers {_ranges([x[0] for x in notes.passes])}: stacked sheets under "
+                        f"one layer comment, estimated as {sum(x[1] for x in notes.passes):,} passes "
+                        f"(a run over an earlier one of its pass starts the next)")
     if notes.degenerate:
-        warnings.append(f"normals: layers {_ranges(notes.degenerate)}: points on a single line (or fewer "
-                        f"than 3): normals from neighbours along the line")
+        warnings.append(f"normals: layers {_ranges(sorted(set(notes.degenerate)))}: points on a single "
+                        f"line (or fewer than 3): normals from neighbours along the line")
     if notes.mesh_failed:
-        warnings.append(f"normals: layers {_ranges(notes.mesh_failed)}: triangulation failed, local fit used")
+        warnings.append(f"normals: layers {_ranges(sorted(set(notes.mesh_failed)))}: triangulation "
+                        f"failed, local fit used")
     if notes.noisy:
-        ls = [x[0] for x in notes.noisy]
+        ls = sorted(set(x[0] for x in notes.noisy))
         sig = max(x[1] for x in notes.noisy)
         rad = max(x[2] for x in notes.noisy)
         warnings.append(f"normals: layers {_ranges(ls)}: z noise up to {sig:.3f} mm, local fit over "
@@ -541,7 +640,7 @@ def seed_normals(tp: Toolpath) -> Normals:
         p = xyz[sel]
         first, inv = _unique_xy(p)
         q = p[first]
-        s = _triangulate(q[:, :2]) if len(q) >= 3 else None
+        s = _triangulate(q[:, :2], shear=False) if len(q) >= 3 else None
         if s is None:
             continue
         if li >= 0:

@@ -1447,22 +1447,15 @@ def _joint_move(q0: np.ndarray, q1: np.ndarray, vel: np.ndarray, acc: np.ndarray
 def _turn_to_vertical(quat: np.ndarray) -> np.ndarray:
     """The tool orientation turned by the smallest rotation that points its axis (z) straight
     down, spin kept: an upright tool swings least when the wrist turns."""
-    w, x, y, z = quat
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-    a, down = R[:, 2], np.array([0.0, 0.0, -1.0])
-    c = float(np.clip(a @ down, -1.0, 1.0))
-    axis = np.cross(a, down)
-    n = np.linalg.norm(axis)
-    if n < 1e-9:
+    from .kinematics import matrix_to_quat, quat_to_matrix
+    R = quat_to_matrix(quat)
+    axis = np.cross(R[:, 2], [0.0, 0.0, -1.0])          # sin(angle) * the turn's axis
+    s, c = np.linalg.norm(axis), -R[2, 2]
+    if s < 1e-9:
         return quat.copy()
-    ang = np.arctan2(n, c)
-    h = np.concatenate(([np.cos(ang / 2)], np.sin(ang / 2) * axis / n))   # rotation a -> down
-    hw, hx, hy, hz = h
-    out = np.array([hw * w - hx * x - hy * y - hz * z, hw * x + hx * w + hy * z - hz * y,
-                    hw * y - hx * z + hy * w + hz * x, hw * z + hx * y - hy * x + hz * w])
-    return out / np.linalg.norm(out)
+    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    turn = np.eye(3) + K + K @ K * ((1.0 - c) / (s * s))    # Rodrigues, K = sin * [axis]x
+    return matrix_to_quat(turn @ R)
 
 
 def _lift_leg(p: np.ndarray, quat: np.ndarray, qn: np.ndarray, zs: float, up: bool,
@@ -1614,8 +1607,7 @@ def _reconfigure_travels(traj: Trajectory, travels: np.ndarray, e_rows: np.ndarr
         x_dn_pts = np.vstack((x_dn[1:], pb[None]))
         q_dn_pts = np.vstack((q_dn[1:], qb[None]))
         qt_dn_pts = np.vstack((qt_dn[1:], qtb[None]))
-        xj = np.asarray(spec.fk(mv["q"])[0], float)
-        qtj = np.asarray(spec.fk(mv["q"])[1], float)
+        xj, qtj = (np.asarray(v, float) for v in spec.fk(mv["q"]))
         nu, nd = x_up.shape[0], x_dn_pts.shape[0]
         nan = np.full(nu + nj + nd, np.nan)
         tj, vj = nan.copy(), nan.copy()

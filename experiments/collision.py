@@ -18,6 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from planner.cell import load_cell  # noqa: E402
+from tables import markdown_table  # noqa: E402
 from planner.collision import CollisionOptions  # noqa: E402
 from planner.gcode import read_gcode  # noqa: E402
 from planner.normals import estimate_normals  # noqa: E402
@@ -82,14 +83,9 @@ def main() -> int:
             skipped.append(f"{f.name} ({type(e).__name__}: {e})")
             continue
         print(rows[-1], flush=True)
-    cols = list(rows[0]) if rows else []
-    fmt = lambda v: f"{v:.2f}" if isinstance(v, float) else str(v)  # noqa: E731
-    md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    md += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
+    text = markdown_table(rows, list(rows[0]) if rows else [])
     if skipped:
-        md.append("")
-        md.append("Skipped: " + "; ".join(skipped))
-    text = "\n".join(md) + "\n"
+        text += "\nSkipped: " + "; ".join(skipped) + "\n"
     print(text)
     if a.md:
         Path(a.md).write_text(text)

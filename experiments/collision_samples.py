@@ -18,6 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tables import markdown_table
+
 ROOT = Path(__file__).resolve().parents[1]
 # files with rotary words are planned with the machine they were written for (as in the tests)
 MACHINES = {"s4_pi_side_paint_BC_G93.gcode": "s4_core_r_theta",
@@ -72,12 +74,9 @@ def main() -> int:
         print(json.dumps(rows[-1]), flush=True)
     cols = ["file", "exit", "min_clearance_mm", "rows_under", "moved", "collision_points",
             "other_unreachable", "first_collision", "bar", "cpu_s", "wall_s"]
-    fmt = lambda v: f"{v:.2f}" if isinstance(v, float) else ("" if v is None else str(v))  # noqa: E731
-    md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for r in rows:
-        md.append("| " + " | ".join(fmt(r.get(c)) if c != "first_collision" or "error" not in r
-                                    else r["error"] for c in cols) + " |")
-    text = "\n".join(md) + "\n"
+    # a file the planner refused shows its message where the first collision would stand
+    text = markdown_table([dict(r, first_collision=r["error"]) if "error" in r else r
+                           for r in rows], cols)
     print(text)
     if a.md:
         Path(a.md).write_text(text)

@@ -42,7 +42,6 @@ class WindowSolver:
         self.fk = fk_tcp
         self.w = weights
         self._cache: dict[tuple[int, int], ca.Function] = {}
-        self.last_status = ""           # IPOPT's return status of the last solve
 
     def _solver(self, n: int, max_iter: int) -> ca.Function:
         key = (n, max_iter)
@@ -79,8 +78,10 @@ class WindowSolver:
 
     def solve(self, q0: np.ndarray, p_target: np.ndarray, z_ref: np.ndarray, ds_mm: np.ndarray,
               down: np.ndarray, cos_tilt: float, lower: np.ndarray, upper: np.ndarray,
-              pin_first: bool, pin_last: bool, max_iter: int = 100) -> tuple[np.ndarray, bool]:
-        """One window: q0 (m,6) warm start (finite), targets (m,3), reference axes (m,3), ds (m,)."""
+              pin_first: bool, pin_last: bool,
+              max_iter: int = 100) -> tuple[np.ndarray, bool, str]:
+        """One window: q0 (m,6) warm start (finite), targets (m,3), reference axes (m,3), ds (m,).
+        Returns the joints, IPOPT's success and its return status."""
         m = len(q0)
         n = next((k for k in SIZES if k >= m), None)
         if n is None:
@@ -108,8 +109,8 @@ class WindowSolver:
         ubg = np.concatenate([np.zeros(3 * n), np.full(n, np.inf)])
         r = s(x0=q0c.ravel(), p=p, lbx=lbx.ravel(), ubx=ubx.ravel(), lbg=lbg, ubg=ubg)
         st = s.stats()
-        self.last_status = str(st.get("return_status", ""))
-        return np.asarray(r["x"]).reshape(n, 6)[:m], bool(st.get("success", False))
+        return (np.asarray(r["x"]).reshape(n, 6)[:m], bool(st.get("success", False)),
+                str(st.get("return_status", "")))
 
 
 @dataclass
@@ -268,7 +269,7 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
         ds_w[0] = 0.0
         tried[a:b] = True
         counts.windows += 1
-        qn, ok = solver.solve(qa, p_base[a:b], z_base[a:b], ds_w, down, cos_t + 1e-12,
+        qn, ok, status = solver.solve(qa, p_base[a:b], z_base[a:b], ds_w, down, cos_t + 1e-12,
                               lower, upper, pin_first, pin_last,
                               max_iter=iters)
         new_sl = slack_deg(qn, lim)
@@ -292,7 +293,7 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
                 a2, b2 = max(g_start[a], mid - SIZES[-1] // 2), min(g_end[a], mid + SIZES[-1] // 2)
             # more iterations only help a solve that ran out of them; one that IPOPT found
             # locally infeasible needs the room of the longer window, not a longer search
-            more = 3 if solver.last_status == "Maximum_Iterations_Exceeded" else 1
+            more = 3 if status == "Maximum_Iterations_Exceeded" else 1
             todo.insert(0, (a2, b2, level + 1, iters * more))
     counts.points_tried = int(tried.sum())
     counts.points_fixed = int((infeasible_before & (sl >= 0)).sum())

@@ -30,9 +30,6 @@ PARTS = {100_000: (70.0, 4), 1_000_000: (150.0, 9)}     # as bench_scaling: side
 
 
 def child(size: int, place_mm: float, search: bool) -> dict:
-    from planner.cell import load_cell
-    from planner.gcode import read_gcode
-    from planner.normals import estimate_normals
     from planner.orient import OrientOptions, plan_orientation
     from planner.pipeline import PlanOptions, plan_gcode
     from planner.synth import make_part
@@ -48,12 +45,9 @@ def child(size: int, place_mm: float, search: bool) -> dict:
         w0, c0 = time.perf_counter(), time.process_time()
         res = plan_gcode(str(path), opts)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-        # the share that needs the repair: the fast path alone on the same points
-        tp = read_gcode(str(path))
-        nr = estimate_normals(tp)
-        cell = load_cell(None, robot="irb1200")
-        _, fast = plan_orientation(tp, nr, cell, OrientOptions(place=place, refine=False,
-                                                                search=False))
+    # the share that needs the repair: the fast path alone on the plan's own points and normals
+    _, fast = plan_orientation(res.toolpath, res.normals, res.cell,
+                               OrientOptions(place=place, refine=False, search=False))
     o = res.orient
     return dict(size=size, points=int(o.points), need=int(fast.unreachable_count),
                 tried=int(o.repair_points_tried), fixed=int(o.repair_points_fixed),

@@ -1369,6 +1369,7 @@ def _invert_profile(prof: dict, leg: np.ndarray, s: np.ndarray) -> tuple[np.ndar
 
 _JOINT_ROW_S = 0.05       # reconfiguration moves: rows at most this far apart in time ...
 _CHECK_SUB = 10           # ... with the TCP checked at this many points per row interval
+_SPARSE_CHECK_SUB = 40    # rows spaced by the shortest move: the checked points per interval
 
 
 def _near_max(hm: _HeightMap, xy: np.ndarray, radius: float) -> np.ndarray:
@@ -1408,11 +1409,16 @@ def _profile_at(profiles, t: np.ndarray) -> np.ndarray:
 
 
 def _joint_move(q0: np.ndarray, q1: np.ndarray, vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray,
-                fk: FkFn, step_m: float) -> dict:
+                fk: FkFn, step_m: float, min_move_s: float = 0.0) -> dict:
     """Jerk-limited joint-space move rest to rest (ruckig, all joints synchronised), sampled at
-    equal times (<= _JOINT_ROW_S and <= step_m of TCP path apart) and _CHECK_SUB times as densely
-    for the clearance check. Equal sampling of the profile keeps finite differences in limits:
-    a first difference is a mean velocity, a second one a weighted mean acceleration."""
+    equal times. Equal sampling of the profile keeps finite differences in limits: a first
+    difference is a mean velocity, a second one a weighted mean acceleration.
+
+    min_move_s = 0: rows <= _JOINT_ROW_S and <= step_m of TCP path apart, the TCP checked on the
+    profile _CHECK_SUB times as densely. min_move_s > 0: rows as close as the shortest move
+    allows (>= min_move_s apart; a fast wrist turn at 500 mm/s of TCP speed sampled every 5 mm
+    would be a move every 10 ms), and the TCP checked on both the profile and the joint-linear
+    path between the rows, which is what `MoveAbsJ` between them drives (xyz_dense holds both)."""
     from ruckig import InputParameter, Result, Ruckig, Trajectory as RuckigTrajectory
 
     otg, traj, inp = Ruckig(6), RuckigTrajectory(6), InputParameter(6)
@@ -1425,23 +1431,39 @@ def _joint_move(q0: np.ndarray, q1: np.ndarray, vel: np.ndarray, acc: np.ndarray
     if res not in (Result.Working, Result.Finished) or any(p.brake.duration > 0 for p in prs):
         raise InfeasiblePlan(f"ruckig could not time a joint-space reconfiguration move: {res}")
     dur = max(float(traj.duration), _MIN_MOVE_S)
-    n = max(1, int(np.ceil(dur / _JOINT_ROW_S - 1e-9)))
-    for _ in range(4):
-        t = np.linspace(0.0, dur, n * _CHECK_SUB + 1)
+    if min_move_s > 0:
+        # a hair over the minimum, so that the rows' rounded times keep every move above it
+        n = max(1, int(np.floor(dur / (min_move_s * (1.0 + 1e-6)))))
+        sub = _SPARSE_CHECK_SUB
+        t = np.linspace(0.0, dur, n * sub + 1)
         qd = _profile_at(prs, np.minimum(t, float(traj.duration)))
         qd[0], qd[-1] = q0, q1
+        knots = qd[::sub]
+        f = (np.arange(n * sub) % sub / sub)[:, None]
+        seg = np.arange(n * sub) // sub
+        q_lin = knots[seg] + f * (knots[seg + 1] - knots[seg])
         xd = np.asarray(fk(qd)[0], float)
-        # the TCP path length over each row interval (its dense polyline) bounds the chord
-        arc = np.add.reduceat(np.linalg.norm(np.diff(xd, axis=0), axis=1),
-                              np.arange(0, n * _CHECK_SUB, _CHECK_SUB))
-        if arc.max() <= step_m:
-            break
-        n = int(np.ceil(n * arc.max() / step_m * 1.05))
+        x_check = np.vstack((xd, np.asarray(fk(q_lin)[0], float)))
+    else:
+        n = max(1, int(np.ceil(dur / _JOINT_ROW_S - 1e-9)))
+        sub = _CHECK_SUB
+        for _ in range(4):
+            t = np.linspace(0.0, dur, n * sub + 1)
+            qd = _profile_at(prs, np.minimum(t, float(traj.duration)))
+            qd[0], qd[-1] = q0, q1
+            xd = np.asarray(fk(qd)[0], float)
+            # the TCP path length over each row interval (its dense polyline) bounds the chord
+            arc = np.add.reduceat(np.linalg.norm(np.diff(xd, axis=0), axis=1),
+                                  np.arange(0, n * sub, sub))
+            if arc.max() <= step_m:
+                break
+            n = int(np.ceil(n * arc.max() / step_m * 1.05))
+        x_check = xd
     h = t[1] - t[0]
     v = np.zeros(t.size)
     v[1:-1] = np.linalg.norm(xd[2:] - xd[:-2], axis=1) / (2.0 * h)
-    rows = slice(_CHECK_SUB, None, _CHECK_SUB)          # the rows after the start
-    return dict(t=t[rows], q=qd[rows], v=v[rows], xyz_dense=xd)
+    rows = slice(sub, None, sub)          # the rows after the start
+    return dict(t=t[rows], q=qd[rows], v=v[rows], xyz_dense=x_check)
 
 
 def _turn_to_vertical(quat: np.ndarray) -> np.ndarray:
@@ -1481,13 +1503,13 @@ def _lift_leg(p: np.ndarray, quat: np.ndarray, qn: np.ndarray, zs: float, up: bo
 
 
 def _joint_route(knots: list, vel, acc, jerk, fk: FkFn, step: float, hm: "_HeightMap",
-                 radius: float, clr: float) -> tuple[dict, float]:
+                 radius: float, clr: float, min_move_s: float = 0.0) -> tuple[dict, float]:
     """Rest-to-rest joint moves through the knots (joint vectors), as one piece: rows with the
     time from the first knot (at rest at every via) and the TCP's worst dip below what is
     printed nearby + clearance and below the bed + clearance (deficit, m; <= 0: clear)."""
     ts, qs, vs, deficit, t0 = [], [], [], -np.inf, 0.0
     for qa, qb in zip(knots[:-1], knots[1:]):
-        mv = _joint_move(qa, qb, vel, acc, jerk, fk, step)
+        mv = _joint_move(qa, qb, vel, acc, jerk, fk, step, min_move_s)
         xd = mv["xyz_dense"]
         need = np.maximum(_near_max(hm, xd[:, :2], radius) + clr, clr)
         deficit = max(deficit, float((need - xd[:, 2]).max()))
@@ -1531,7 +1553,7 @@ def _reconfigure_one(pe, pb, qte, qtb, qe, qb, z_start: float, top: float, hm, s
             if any(k is None for k in knots):
                 return None
             mv, deficit = _joint_route(knots, vel, acc, jerk, spec.fk, step, hm,
-                                       spec.radius_m, clr)
+                                       spec.radius_m, clr, spec.min_move_s)
             if deficit <= 1e-9:
                 return dict(up=up, dn=dn, mv=mv, zs=zs)
             zs += deficit + clr

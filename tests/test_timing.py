@@ -596,7 +596,7 @@ def ik_wrist(xyz, quat, q_near=None):
     return np.where(far[:, None], alt, q)
 
 
-def _branch_change_plan():
+def _branch_change_plan(min_move_s=0.0, step_m=TravelSpec.travel_step_m):
     # the tower, then a run on either side with opposite leans, the second on the other wrist
     # branch: the travel between them crosses the tower and must reconfigure the wrist
     tower = raster(-0.01, -0.01, 0.02, 0.02, 0.001, z=0.010)
@@ -610,7 +610,7 @@ def _branch_change_plan():
     q[r2, 5] += np.pi
     branch = np.where(r2, 1, 0).astype(np.int8)
     traj = Trajectory(**{**traj.__dict__, "q_rad": q, "branch": branch})
-    spec = TravelSpec(ik=ik_wrist, fk=fk_lean)
+    spec = TravelSpec(ik=ik_wrist, fk=fk_lean, min_move_s=min_move_s, travel_step_m=step_m)
     out, rep = time_trajectory(traj, LIM, spec, keep_profile=True)
     return traj, spec, out, rep
 
@@ -680,6 +680,44 @@ def test_branch_change_travels_by_a_checked_joint_space_move():
                               TravelSpec(ik=ik_lean, fk=fk_lean))
     assert rep0.reconfigured_travels == 0
     assert rep0.travel_z_m[1] == pytest.approx(0.010 + spec.clearance_m)
+
+
+def test_joint_move_rows_are_a_shortest_move_apart_and_their_joint_lines_clear_the_tower():
+    # with a shortest move the controller is given, the joint-space move's rows are spaced by
+    # time, not by 5 mm of TCP path; what MoveAbsJ drives between two rows is the straight joint
+    # line, so that line (not only the smooth profile) must clear what is printed
+    # (TCP rows 0.5 mm apart: as dense in time as a fast robot's 5 mm)
+    _, spec0, out0, rep0 = _branch_change_plan(step_m=0.5e-3)
+    traj, spec, out, rep = _branch_change_plan(min_move_s=0.02, step_m=0.5e-3)
+    assert rep.reconfigured_travels == 1
+    tp = rep.travel_profile
+    leg = np.flatnonzero((tp.travel == 1) & (tp.piece == 3))[0]
+    t0, t1 = tp.t0_s[leg], tp.t0_s[leg] + tp.duration_s[leg]
+    i0 = np.flatnonzero(out.run == 1).max()
+    joint = np.flatnonzero((out.t_s > t0 + 1e-9) & (out.t_s <= t1 + 1e-9) & (out.run == -1))
+    assert joint.size >= 10
+    dt = np.diff(out.t_s[np.r_[joint[0] - 1, joint]])
+    assert dt.min() >= 0.02
+    assert dt.max() < 0.04
+    # the dense rows of the same plan without a shortest move came every few ms
+    rows0 = np.flatnonzero(out0.run == -1)
+    assert np.median(np.diff(out0.t_s)[rows0[1:] - 1]) < 0.02
+    done = out.xyz_m[:i0 + 1][out.extrude[:i0 + 1]]
+    low = np.inf
+    for i in joint:
+        for f in np.linspace(0.0, 1.0, 9):
+            p, _ = fk_lean((1 - f) * out.q_rad[i - 1] + f * out.q_rad[i])
+            near = np.hypot(*(done[:, :2] - p[0, :2]).T) <= 0.002
+            if near.any():
+                low = min(low, p[0, 2] - done[near, 2].max())
+            assert p[0, 2] >= spec.clearance_m * (1 - 1e-6)
+    assert np.isfinite(low) and low >= spec.clearance_m * (1 - 1e-6)
+    # joint velocity and acceleration by finite differences of the sparse rows hold
+    sl = slice(joint[0] - 1, joint[-1] + 1)
+    dq = np.abs(np.diff(out.q_rad[sl], axis=0)) / np.diff(out.t_s[sl])[:, None]
+    assert np.all(dq <= VEL * (1 + 1e-6))
+    acc = np.abs(_fd_joint_acc(out))[joint[:-1]]
+    assert np.all(acc <= LIM.acc_rad_s2 * (1 + 1e-6))
 
 
 def test_branch_change_under_a_low_cap_searches_an_upright_route(monkeypatch):

@@ -31,11 +31,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .errors import InputError
-from .timing import slerp  # the same interpolation as the timing stage's travel
+from .timing import _MIN_SEG_M, slerp  # the timing stage's interpolation and shortest path
 from .trajectory import Trajectory
 
 
-_MIN_FEED_M_S = 2e-3        # slowed moves keep at least 2 mm/s
 E_RESOLUTION_MM = 1e-5      # filament a G-code's E rounding may move between two segments
 
 
@@ -297,12 +296,12 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
     if opts.enabled and opts.min_move_ms > 0:
         length = np.zeros(idx.size)
         length[1:] = np.linalg.norm(np.diff(fields["xyz_m"], axis=0), axis=1)
-        # not below 2 mm/s: a move that short (a few um left at a run end) stays short rather
-        # than bring the robot to a crawl inside a bead. No floor relative to the feed: a
-        # G93 file asks for 2 m/s beads on 0.4 mm moves, which 20 ms brings to 20 mm/s
-        floor = np.minimum(_MIN_FEED_M_S, fields["feed_m_s"])
-        cap = np.maximum(length / (opts.min_move_ms * 1e-3), floor)
-        slow = fields["extrude"] & (cap < fields["feed_m_s"]) & (length > 0)
+        # no floor: a 0.03 mm step of a 5-axis bead at 2 mm/s was a 16 ms move inside a run
+        # (and a G93 file asks for 2 m/s beads on 0.4 mm moves, which 20 ms brings to 20 mm/s);
+        # a zero-length move (a run of one point, a turn on the spot) lasts the minimum over
+        # the timing stage's 1 um path
+        cap = np.maximum(length, _MIN_SEG_M) / (opts.min_move_ms * 1e-3)
+        slow = fields["extrude"] & (cap < fields["feed_m_s"])
         slow[0] = False
         capped = int(slow.sum())
         fields["feed_m_s"] = np.where(slow, cap, fields["feed_m_s"])

@@ -119,6 +119,23 @@ def test_no_move_shorter_than_the_minimum():
     assert rep.max_path_dev_mm <= 0.02
 
 
+def test_tiny_steps_and_points_on_the_spot_last_the_minimum_too():
+    """A 0.03 mm connector between two lines (a corner no merge may cut) and a run whose only
+    target is its start point (a dot of filament): at 30 mm/s and 20 ms they need 1.5 mm/s and
+    the 1 um path the timing gives a zero-length move, below any fixed speed floor."""
+    zig = np.array([[0.0, 0.0, 0], [0.01, 0.0, 0], [0.01, 0.03e-3, 0], [0.0, 0.03e-3, 0]])
+    dot = np.array([[0.02, 0.0, 0], [0.02, 0.0, 0]])
+    tr = _traj([zig, dot])
+    out, rep = reduce_points(tr, ReduceOptions())
+    seg = np.r_[0, np.linalg.norm(np.diff(out.xyz_m, axis=0), axis=1)]
+    ext = out.extrude
+    assert len(out) == len(tr)                     # nothing merges
+    assert np.all(np.maximum(seg[ext], 1e-6) / out.feed_m_s[ext] >= 0.02 * (1 - 1e-12))
+    assert out.feed_m_s[2] == pytest.approx(0.03e-3 / 0.02)
+    assert out.feed_m_s[-1] == pytest.approx(1e-6 / 0.02)
+    assert rep.short_moves_slowed == 2
+
+
 def test_reduction_is_off_on_request_and_deterministic():
     R = 0.02
     ang = np.arange(0, np.pi / 2, 0.1e-3 / R)

@@ -266,7 +266,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
         t = time.perf_counter()
         stand = dwell.standing_seconds(tp, traj)     # G4 dwells: where the robot stands
         traj = dwell.split_runs(traj, stand)
-        traj, reduction = reduce_points(traj, opts.reduce)
+        traj, reduction = reduce_points(traj, opts.reduce, fk=lambda q: tcp_fk(cell, q))
         stage_s["reduce"] = time.perf_counter() - t
     t = time.perf_counter()
     traj, crep, part = _collision_stage(traj, cell, opts, full)

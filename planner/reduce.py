@@ -31,6 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .errors import InputError
+from .refit import FkFn, Refit, ragged, refit_short_moves
 from .timing import _MIN_SEG_M, slerp  # the timing stage's interpolation and shortest path
 from .trajectory import Trajectory
 
@@ -64,6 +65,9 @@ class ReduceReport:
     max_orient_dev_deg: float
     max_rate_dev: float            # relative, filament per mm
     short_moves_slowed: int        # short moves kept, with a feed that makes them last the minimum
+    refit_stretches: int = 0       # chains of short moves given new targets (planner/refit.py)
+    refit_moves_before: int = 0    # ... their moves before
+    refit_moves_after: int = 0     # ... and after
 
     def summary(self) -> dict:
         return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
@@ -260,9 +264,11 @@ def _short_passes(p: _Path, keep: np.ndarray, interior: np.ndarray, opts: Reduce
     return dropped, max_path, max_ori
 
 
-def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
-                  ) -> tuple[Trajectory, ReduceReport]:
-    """The orient stage's trajectory with interior run targets merged (see the module notes)."""
+def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions(),
+                  fk: FkFn | None = None) -> tuple[Trajectory, ReduceReport]:
+    """The orient stage's trajectory with interior run targets merged (see the module notes);
+    with the robot's forward kinematics `fk` (joints (K,6) -> TCP xyz, quat in the wobj frame)
+    chains of short moves are also refit with new targets (planner/refit.py)."""
     opts.validate()
     M = len(traj)
     ext = np.asarray(traj.extrude, bool)
@@ -288,13 +294,21 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
         fields["e_per_m"][merged + 1] = (p.cum_e[bb] - p.cum_e[aa]) / np.maximum(chord, 1e-12)
         rows, _, start = _spans(aa, bb + 1)
         fields["feed_m_s"][merged + 1] = np.minimum.reduceat(p.feed[rows], start)
+    rf = Refit.empty()
+    if opts.enabled and opts.min_move_ms > 0 and fk is not None:
+        rf = refit_short_moves(p, idx, fields["feed_m_s"], fields["extrude"], interior,
+                               np.asarray(traj.q_rad, float), fk, opts.path_tol_mm * 1e-3,
+                               np.radians(opts.orient_tol_deg), opts.rate_tol,
+                               opts.min_move_ms * 1e-3, E_RESOLUTION_MM)
+        if rf.a.size:
+            fields = _with_refit(traj, fields, rf)
     # a short move that no merge within tolerance removes keeps its geometry and gets a feed
     # it takes min_move_s at (TCP speed <= feed in the timing stage); the extrusion rate follows
     # the real speed, so the bead stays right. These are mostly infill U-turns, where the robot
     # slows down anyway
     capped = 0
     if opts.enabled and opts.min_move_ms > 0:
-        length = np.zeros(idx.size)
+        length = np.zeros(len(fields["xyz_m"]))
         length[1:] = np.linalg.norm(np.diff(fields["xyz_m"], axis=0), axis=1)
         # no floor: a 0.03 mm step of a 5-axis bead at 2 mm/s was a 16 ms move inside a run
         # (and a G93 file asks for 2 m/s beads on 0.4 mm moves, which 20 ms brings to 20 mm/s);
@@ -307,11 +321,47 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions()
         fields["feed_m_s"] = np.where(slow, cap, fields["feed_m_s"])
     out = replace(traj, **fields)
     rep = ReduceReport(
-        targets_before=M, targets_after=int(idx.size), dropped_tolerance=n_tol,
-        dropped_short=n_short, max_path_dev_mm=max(mp, sp) * 1e3,
-        max_orient_dev_deg=float(np.degrees(max(mo, so))), max_rate_dev=mr,
-        short_moves_slowed=capped)
+        targets_before=M, targets_after=len(out), dropped_tolerance=n_tol,
+        dropped_short=n_short, max_path_dev_mm=max(mp, sp, rf.max_path_dev_m) * 1e3,
+        max_orient_dev_deg=float(np.degrees(max(mo, so, rf.max_orient_dev_rad))),
+        max_rate_dev=mr, short_moves_slowed=capped, refit_stretches=int(rf.a.size),
+        refit_moves_before=int((rf.b - rf.a).sum()), refit_moves_after=int(rf.n.sum()))
     return out, rep
+
+
+def _with_refit(traj: Trajectory, fields: dict, rf: Refit) -> dict:
+    """The kept rows' fields with every refit stretch's inner targets replaced by its new ones
+    and its moves' filament per m and feed set."""
+    K = fields["xyz_m"].shape[0]
+    inner, _, _ = _spans(rf.a, rf.b)
+    keep = np.ones(K, bool)
+    keep[inner] = False
+    owner, j, _ = ragged(rf.n - 1)
+    key = np.concatenate((np.arange(K, dtype=float)[keep],
+                          rf.a[owner] + (j + 1) / rf.n[owner] * (rf.b - rf.a)[owner]))
+    order = np.argsort(key, kind="stable")
+    r0, r1 = rf.row0, rf.row0 + 1
+    nrm = np.asarray(traj.normal, float)
+    normal = nrm[r0] + rf.frac[:, None] * (nrm[r1] - nrm[r0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    m_owner, m_j, m_start = ragged(rf.n)
+    e_inner = rf.e_per_m[(m_start[owner] + j)]          # the move arriving at inner target j
+    new = {"xyz_m": rf.xyz, "quat_wxyz": rf.quat, "normal": normal,
+           "tilt_deg": np.degrees(np.arccos(np.clip(-_tool_z(rf.quat)[:, 2], -1.0, 1.0))),
+           "q_rad": rf.q, "extrude": np.ones(owner.size, bool),
+           "feed_m_s": rf.feed_m_s[owner], "e_per_m": e_inner,
+           "source_row": np.asarray(traj.source_row)[rf.src]}
+    for name in ("layer", "run", "branch", "unreachable"):
+        new[name] = np.asarray(getattr(traj, name))[r1]
+    fields = {k: v.copy() for k, v in fields.items()}
+    last = m_start + rf.n - 1
+    fields["e_per_m"][rf.b] = rf.e_per_m[last]
+    fields["feed_m_s"][rf.b] = rf.feed_m_s
+    out = {}
+    for name, v in fields.items():
+        cat = np.concatenate((v[keep], np.asarray(new[name]).astype(v.dtype, copy=False)))
+        out[name] = cat[order]
+    return out
 
 
 def move_rate_stats(traj: Trajectory) -> dict:

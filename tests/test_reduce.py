@@ -136,6 +136,45 @@ def test_tiny_steps_and_points_on_the_spot_last_the_minimum_too():
     assert rep.short_moves_slowed == 2
 
 
+def _gantry_fk(q):
+    """A gantry robot for the refit: joints 1-3 are the TCP's x, y, z, the tool points down."""
+    return q[:, :3].copy(), np.tile(DOWN, (q.shape[0], 1))
+
+
+def test_a_curve_of_short_chords_is_refit_with_new_targets_that_hold_the_feed():
+    """A 16 mm radius arc sliced into 1.05 mm chords at 60 mm/s: 17.5 ms a move. Dropping every
+    other point would be 0.034 mm off the curve, so a subset of the points must slow every move
+    to 20 ms; 1.2 mm chords through new points on the path stay 0.011 mm off and hold 60 mm/s."""
+    R, step = 0.016, 1.05e-3
+    ang = np.arange(0, 1.5 * np.pi, step / R)
+    arc = np.stack([R * np.cos(ang), R * np.sin(ang), np.zeros_like(ang)], 1)
+    tr = _traj([arc], feed=0.06)
+    tr = Trajectory(**{**tr.__dict__, "q_rad": np.hstack((arc, np.zeros((len(arc), 3))))})
+    plain, rep0 = reduce_points(tr)
+    out, rep = reduce_points(tr, fk=_gantry_fk)
+    assert len(plain) == len(tr) and rep0.short_moves_slowed == len(tr) - 1
+    assert rep.refit_stretches >= 1 and len(out) < 0.9 * len(tr)
+    # the new polyline and the arc's polyline stay within the tolerance of each other
+    assert _dist_to_polyline(arc, out.xyz_m).max() <= 0.02e-3 + 1e-12
+    assert _dist_to_polyline(out.xyz_m, arc).max() <= 0.02e-3 + 1e-12
+    assert rep.max_path_dev_mm <= 0.02
+    # joints and poses agree, run ends stay, the filament is exact, source rows stay distinct
+    assert np.allclose(_gantry_fk(out.q_rad)[0], out.xyz_m, atol=1e-15)
+    assert np.array_equal(out.xyz_m[[0, -1]], arc[[0, -1]])
+    assert np.allclose(_filament(out), _filament(tr), rtol=1e-12)
+    assert np.all(np.diff(out.source_row) > 0)
+    # every move still lasts 20 ms at its feed; the run takes less time than slowed
+    seg = np.r_[0, np.linalg.norm(np.diff(out.xyz_m, axis=0), axis=1)]
+    seg0 = np.r_[0, np.linalg.norm(np.diff(plain.xyz_m, axis=0), axis=1)]
+    assert np.all(seg[1:] / out.feed_m_s[1:] >= 0.02 * (1 - 1e-9))
+    t, t0 = np.sum(seg[1:] / out.feed_m_s[1:]), np.sum(seg0[1:] / plain.feed_m_s[1:])
+    assert t < 0.95 * t0
+    assert t == pytest.approx(np.sum(seg0) / 0.06, rel=2e-3)      # the feed, no slowing
+    assert np.all(out.feed_m_s[1:] == 0.06)
+    a, _ = reduce_points(tr, fk=_gantry_fk)
+    assert np.array_equal(a.xyz_m, out.xyz_m) and np.array_equal(a.e_per_m, out.e_per_m)
+
+
 def test_reduction_is_off_on_request_and_deterministic():
     R = 0.02
     ang = np.arange(0, np.pi / 2, 0.1e-3 / R)

@@ -31,6 +31,7 @@ import numpy as np
 FkFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 _STEP_TRIES = 4       # polylines tried one move more at a time before the bisection
+_PIECE_MOVES = 8      # chains are fit in pieces of about this many moves
 _NEIGHBOUR_MOVES = 3  # a chain takes a neighbouring move up to this many shortest moves long
 _CHORD_MARGIN = 1.01  # arc steps this much longer than the shortest move: a chord is shorter
 
@@ -97,11 +98,19 @@ def _stretches(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray, interior: 
     mv = np.flatnonzero(take)
     ends = np.zeros(starts.size, np.int64)
     np.maximum.at(ends, chain_id[mv], mv)
-    cost = np.bincount(chain_id[mv], weights=np.maximum(min_s, length[mv] / feed[mv]),
-                       minlength=starts.size)
     a, b = starts - 1, ends
-    two = b - a >= 2
-    return a[two], b[two], cost[two]
+    # long chains in pieces of about _PIECE_MOVES moves: equal steps then follow a curvature
+    # that changes along the chain, and a failed fit costs only its piece
+    pieces = np.maximum(np.ceil((b - a) / _PIECE_MOVES).astype(np.int64), 1)
+    owner, k, _ = ragged(pieces)
+    cut_a = a[owner] + (k * (b - a)[owner]) // pieces[owner]
+    cut_b = a[owner] + ((k + 1) * (b - a)[owner]) // pieces[owner]
+    mc = np.zeros(K)
+    mc[mv] = np.maximum(min_s, length[mv] / feed[mv])
+    cmc = np.cumsum(mc)
+    cost = cmc[cut_b] - cmc[cut_a]
+    two = cut_b - cut_a >= 2
+    return cut_a[two], cut_b[two], cost[two]
 
 
 def _interp_cum(p, rows: np.ndarray, frac: np.ndarray) -> np.ndarray:

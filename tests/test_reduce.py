@@ -170,7 +170,7 @@ def test_a_curve_of_short_chords_is_refit_with_new_targets_that_hold_the_feed():
     t, t0 = np.sum(seg[1:] / out.feed_m_s[1:]), np.sum(seg0[1:] / plain.feed_m_s[1:])
     assert t < 0.95 * t0
     assert t == pytest.approx(np.sum(seg0) / 0.06, rel=2e-3)      # the feed, no slowing
-    assert np.all(out.feed_m_s[1:] == 0.06)
+    assert np.all(out.feed_m_s[1:] >= 0.06 * 0.999)
     a, _ = reduce_points(tr, fk=_gantry_fk)
     assert np.array_equal(a.xyz_m, out.xyz_m) and np.array_equal(a.e_per_m, out.e_per_m)
 

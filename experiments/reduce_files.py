@@ -6,6 +6,8 @@ against the same plan without reduction. Prints a markdown table.
 from __future__ import annotations
 
 import argparse
+import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,6 +18,9 @@ from planner.errors import InputError
 from planner.pipeline import PlanOptions, plan_gcode, rapid_cell
 from planner.rapid import render_rapid
 from planner.reduce import ReduceOptions, move_rate_stats
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from move_time import lower_bound, time_breakdown  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "gcode"
 
@@ -60,15 +65,37 @@ def hops_over_beads(traj, radius_mm: float, bead_mm: float = 0.1, step_mm: float
 MACHINES = {"open5x_propeller_UV.gcode": "open5x", "s4_pi_side_paint_BC_G93.gcode": "s4_core_r_theta"}
 
 
-def _plan(f: Path, opts: PlanOptions):
+def _plan(f: Path, opts: PlanOptions, collision: bool = True):
+    from planner.collision import CollisionOptions
     tag = ""
     if f.name in MACHINES:
         opts = replace(opts, machine=MACHINES[f.name])
         tag = f" (--machine {MACHINES[f.name]})"
+    if not collision:
+        opts = replace(opts, collision=CollisionOptions(enabled=False))
     try:
-        return plan_gcode(f, opts), tag
+        res = plan_gcode(f, opts)
     except InputError:  # the quirks file: planned repaired, as in sample_files.py
-        return plan_gcode(f, replace(opts, fix_z_drops=True)), tag + " (--fix-z-drops)"
+        opts = replace(opts, fix_z_drops=True)
+        tag += " (--fix-z-drops)"
+        res = plan_gcode(f, opts)
+    return res, tag
+
+
+def _pair(f: Path):
+    """The file planned without and with reduction, both with the collision check, or both
+    without it where either plan has rows under the clearance (the table says how many)."""
+    base, tag = _plan(f, PlanOptions(reduce=ReduceOptions(enabled=False)))
+    res, _ = _plan(f, PlanOptions())
+    under = max(base.collision_count, res.collision_count)
+    if (res.timing is None or base.timing is None) and under and \
+            res.orient.unreachable_count == 0 and base.orient.unreachable_count == 0:
+        # rows under the collision clearance make the plan infeasible: the reduction and the
+        # program are measured on the plans without the check
+        base, tag = _plan(f, PlanOptions(reduce=ReduceOptions(enabled=False)), collision=False)
+        res, _ = _plan(f, PlanOptions(), collision=False)
+        tag += f" (--no-collision: {under:,} rows under the clearance with it)"
+    return base, res, tag
 
 
 def main() -> None:
@@ -81,14 +108,16 @@ def main() -> None:
         raise SystemExit(f"no G-code under {a.data}")
     print("| file | targets before / after | moves/s p50 / p99 / max (before p99) | shortest move ms "
           "| max deviation mm / deg | short moves slowed | modules | cycle s before -> after | "
-          "change | hops over beads 0.25 / 0.45 mm | retracts / primes at standstill (s) | "
+          "change | extra s: minimum / accelerations / travel | least extra s: rate rule / + curves | "
+          "refit chains (moves before -> after) | "
+          "hops over beads 0.25 / 0.45 mm | retracts / primes at standstill (s) | "
           "RAPID warnings |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    wall, cpu = time.perf_counter(), time.process_time()
     for f in files:
-        base, tag = _plan(f, PlanOptions(reduce=ReduceOptions(enabled=False)))
-        res, _ = _plan(f, PlanOptions())
+        base, res, tag = _pair(f)
         if res.timing is None or base.timing is None:
-            print(f"| {f.relative_to(a.data)}{tag} | infeasible |" + " |" * 10)
+            print(f"| {f.relative_to(a.data)}{tag} | infeasible |" + " |" * 13)
             continue
         rep = res.reduction
         mv = move_rate_stats(res.trajectory)["all"]
@@ -100,16 +129,25 @@ def main() -> None:
                                  notes=notes)
         modules = len(files_out) - (1 if len(files_out) > 1 else 0)
         c0, c1 = base.timing.cycle_s, res.timing.cycle_s
+        ro = res.options.reduce
+        bd = time_breakdown(base.trajectory, traj, ro.min_move_ms * 1e-3)
+        lb = lower_bound(base.trajectory, ro.min_move_ms * 1e-3, ro.path_tol_mm * 1e-3,
+                         ro.rate_tol)
+        accel = bd["accel_near_slowed_s"] + bd["accel_rest_s"] - bd["accel_base_s"]
         print(f"| {f.relative_to(a.data)}{tag} | {rep.targets_before:,} / {rep.targets_after:,} | "
               f"{mv['moves_per_s_p50']:.1f} / {mv['moves_per_s_p99']:.1f} / "
               f"{mv['moves_per_s_max']:.1f} ({mv0['moves_per_s_p99']:.1f}) | "
               f"{mv['shortest_move_ms']:.1f} | {rep.max_path_dev_mm:.4f} / "
               f"{rep.max_orient_dev_deg:.3f} | {rep.short_moves_slowed:,} | {modules} | "
               f"{c0:.1f} -> {c1:.1f} | {100 * (c1 / c0 - 1):+.2f} % | "
+              f"{bd['minimum_s']:.1f} / {accel:+.1f} / {bd['other_s'] + bd['path_s']:+.1f} | "
+              f"{lb['extra_rate_only_s']:.1f} / {lb['extra_bound_s']:.1f} | "
+              f"{rep.refit_stretches:,} ({rep.refit_moves_before:,} -> {rep.refit_moves_after:,}) | "
               f"{hops_over_beads(traj, 0.25)} / {hops_over_beads(traj, 0.45)} | "
               f"{res.actions.retracts:,} / {res.actions.primes:,} ({res.actions.standstill_s:.1f}) | "
               f"{len(notes)} |",
               flush=True)
+    print(f"\n{time.perf_counter() - wall:.0f} s wall, {time.process_time() - cpu:.0f} s CPU")
 
 
 if __name__ == "__main__":

@@ -256,3 +256,56 @@ def test_retractions_keep_the_robot_standing_and_cost_their_time(plan):
     assert not standing_rows(res.trajectory).any()
     assert wet.timing.chained_travels < res.timing.chained_travels
     assert wet.timing.cycle_s - res.timing.cycle_s >= wet.actions.standstill_s
+
+
+def test_joint_space_reconfigurations_run_as_checked():
+    """The 'clip' orientation (one spin per run) makes travels that reconfigure in joint space.
+    What the program drives between two MoveAbsJ targets is the straight joint line: read back
+    from the written program, every such line clears what is printed by the lift clearance,
+    and its moves last at least the shortest move."""
+    from scipy.spatial import cKDTree
+    from planner.orient import OrientOptions
+    from planner.pipeline import tcp_fk
+
+    res = plan_gcode(EXAMPLE, PlanOptions(orient=OrientOptions(method="clip")))
+    assert res.feasible and res.timing.reconfigured_travels > 0
+    traj = res.trajectory
+    conf = kin.confdata(res.cell.robot, traj.q_rad)
+    files = render_rapid("dome", traj, rapid_cell(res.cell), conf, max_lines=20000)
+    rp = replay(files, ao_signal=res.cell.extruder_ao)
+    assert len(rp.moves) == len(traj)
+    absj = np.array([m.instr == "MoveAbsJ" for m in rp.moves])
+    absj[0] = False
+    t = np.array([m.t_s or 0.0 for m in rp.moves])
+    min_s = res.options.reduce.min_move_ms * 1e-3
+    # joint-space rows: MoveAbsJ from a MoveAbsJ, away from the straight lift and lower and off
+    # the level legs across (Cartesian rows at the travel height, checked as such)
+    xyz = np.asarray(traj.xyz_m)
+    knot = np.flatnonzero(np.asarray(traj.source_row) >= 0)
+    prev_k = knot[np.clip(np.searchsorted(knot, np.arange(len(traj))) - 1, 0, None)]
+    next_k = knot[np.clip(np.searchsorted(knot, np.arange(len(traj))), None, knot.size - 1)]
+    vertical = ((np.hypot(*(xyz[:, :2] - xyz[prev_k, :2]).T) < 1e-6)
+                | (np.hypot(*(xyz[:, :2] - xyz[next_k, :2]).T) < 1e-6))
+    dz = np.abs(np.diff(xyz[:, 2], prepend=xyz[0, 2]))
+    rows = np.flatnonzero(absj & np.roll(absj, 1) & ~vertical & ~np.roll(vertical, 1)
+                          & (dz > 1e-7))
+    assert rows.size >= 50
+    assert np.mean(t[rows] < min_s - 1e-6) <= 0.01
+    q = np.radians(np.array([rp.moves[i].joints_deg for i in np.r_[rows - 1, rows]]))
+    q0, q1 = q[:rows.size], q[rows.size:]
+    f = np.linspace(0.0, 1.0, 9)[:, None, None]
+    line = (q0[None] + f * (q1 - q0)[None]).reshape(-1, 6)
+    tip = tcp_fk(res.cell, line)[0].reshape(9, rows.size, 3)
+    ext = np.flatnonzero(np.asarray(traj.extrude, bool))
+    tree = cKDTree(xyz[ext, :2])
+    clr = res.options.lift_mm * 1e-3
+    low = np.inf
+    for k, i in enumerate(rows):
+        done = ext < i
+        for p in tip[:, k]:
+            near = np.asarray(tree.query_ball_point(p[:2], 0.002), dtype=np.int64)
+            near = near[done[near]]
+            if near.size:
+                low = min(low, p[2] - xyz[ext[near], 2].max())
+        assert tip[:, k, 2].min() >= clr - 5e-5
+    assert np.isfinite(low) and low >= clr - 5e-5

@@ -13,16 +13,20 @@ number of passes grows with the logarithm of the longest merge):
    and every dropped segment's filament per mm within `rate_tol` of the merged move's (which
    carries the run's filament exactly; segments shorter than `path_tol_mm` are exempt: their
    filament lands less than the tolerance away). Feeds must agree within `rate_tol` too.
-2. no move shorter than `min_move_s` at its feed, except a move that touches a run's end (its
-   start point or last target, which are never dropped): of a short move's two interior end
-   points the one whose removal deviates less is dropped. This step may exceed the tolerance
-   (a 0.04 mm seam step at a corner has nowhere else to go); its largest deviation is reported
-   on its own.
+2. no move shorter than `min_move_s` at its feed: of a short move's two end points the interior
+   one (a run's start point and last target never go) whose removal stays within the
+   tolerances and deviates less is dropped;
+3. with the robot's forward kinematics given, chains of short moves that neither step removes
+   get new targets spaced along the original path (planner/refit.py), where that stays within
+   the tolerances and takes less time with the minimum;
+4. a short move left keeps its geometry and gets the feed that makes it last `min_move_s` (no
+   speed floor: a zero-length move lasts it over the timing stage's 1 um path).
 
 Only interior targets of a run go: a run's start point, its last target, rows where the layer,
 the IK branch or the reachability changes stay. Kept rows keep their orient-stage pose and joints
-unchanged (FK(q) = pose stays exact); the merged moves get the run's filament per mm of the
-merged move and the slowest feed of the moves they replace.
+unchanged (FK(q) = pose stays exact; a refit target's pose is the FK of its joints); the merged
+moves get the run's filament per mm of the merged move and the slowest feed of the moves they
+replace.
 """
 from __future__ import annotations
 

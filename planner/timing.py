@@ -59,10 +59,14 @@ robot does it: straight lift on the ending run's branch to a safe height, a jerk
 joint-space move (ruckig, 6 DOF synchronised, the joint velocity/acceleration limits and
 `TimingLimits.jerk_rad_s3`, default 10 per second x the acceleration) to the next run's start
 lifted to that height on ITS branch, straight lower. The move's rows are the profile at equal
-times (<= 0.05 s and <= `travel_step_m` of TCP path apart), so their finite differences are mean
-velocities and weighted mean accelerations: within the limits. Its TCP follows no straight line,
-so FK at ten times the rows is checked against what is printed so far (within `radius_m`) +
-clearance and the bed; where it dips the safe height goes up by the deficit + clearance and the
+times, so their finite differences are mean velocities and weighted mean accelerations: within
+the limits. With a shortest move (`TravelSpec.min_move_s` > 0) the rows are just over that far
+apart in time (at 500 mm/s of TCP speed, 5 mm apart would be a move every 10 ms), and what the
+program drives between two rows (`MoveAbsJ`: the straight joint line) is checked along with the
+profile, 40 points a row interval; without one, rows are <= 0.05 s and <= `travel_step_m` of TCP
+path apart and the profile is checked at ten times the rows. The TCP follows no straight line, so
+those points are checked against what is printed so far (within `radius_m`) + clearance and the
+bed; where it dips the safe height goes up by the deficit + clearance and the
 move is replanned, up to 100 mm above the part's top. Then other routes are searched: the tool
 turned upright on the lift and lower (it swings least), a via configuration at the safe height
 (above either end or their midpoint, several orientations and joint seeds), straight lifts up to

@@ -5,16 +5,17 @@
   the G-code's feed), the acceleration / joint-limit time above the feed (slowed moves and their
   two neighbours on either side apart from the rest), the change of path length (chords are
   shorter than the polyline they replace) and everything else (travel, standstill).
-- `lower_bound(base, min_s, path_tol_m, rate_tol)`: an estimate of the least extra extruding
-  time over the G-code's feeds that any program with moves of at least min_s needs, from two
-  facts: a move cannot span two neighbouring segments whose filament per mm differ by more
-  than 2 x rate_tol (the rate rule), so each such group of segments takes at least min_s; and
-  on a curve of radius r no polyline within path_tol of it has chords longer than
-  4 sqrt(r path_tol) (vertices outside, chords' middles inside the band), so a curve segment
-  takes at least min_s per such chord. Curvature at a vertex = turn / mean adjacent length,
-  counted on turns under 45 deg (a corner is a vertex of the polyline and costs nothing) and
-  segments shorter than a shortest move at the feed (a long straight line has no curve).
-  Acceleration is not counted: the plan's own dips come on top in both plans.
+- `lower_bound(base, min_s, path_tol_m, rate_tol)`: the least extra extruding time over the
+  G-code's feeds that a program with moves of at least min_s needs, from facts any program
+  within the reducer's rules obeys: a move cannot span two neighbouring segments whose filament
+  per mm bands (rate_tol and the E rounding allowance) do not overlap, nor a sharp corner
+  (>= 45 deg, both segments longer than path_tol over its sine), so each group of segments
+  between such places takes at least min_s ("groups"); with curves: on a curve of radius r no
+  polyline within path_tol has chords longer than 4 sqrt(r path_tol) (vertices outside, chords'
+  middles inside the band), so a curve segment takes at least min_s per such chord, curvature
+  at a vertex = turn / mean adjacent length on gentle turns of short segments (an estimate:
+  a sliced curve's noise is not in it). Acceleration is not counted: the plan's own dips come
+  on top in both plans.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ def _moves(traj):
     run = np.asarray(traj.run)
     m = np.flatnonzero(ext[1:]) + 1           # moves arriving at an extruding row
     L = np.linalg.norm(traj.xyz_m[m] - traj.xyz_m[m - 1], axis=1)
-    dt = np.diff(traj.t_s)[m - 1]
+    dt = np.diff(traj.t_s)[m - 1] if traj.timed else None
     return m, L, dt, run
 
 
@@ -70,26 +71,33 @@ def time_breakdown(base, reduced, min_s: float) -> dict:
     }
 
 
-def lower_bound(base, min_s: float, path_tol_m: float, rate_tol: float) -> dict:
+def lower_bound(base, min_s: float, path_tol_m: float, rate_tol: float,
+                e_resolution_mm: float = 1e-5) -> dict:
     m, L, _, run = _moves(base)
     f = np.asarray(base.feed_m_s, float)[m]
     e = np.asarray(base.e_per_m, float)[m]
     same = np.zeros(m.size, bool)           # move k continues the run of move k - 1
     same[1:] = (m[1:] == m[:-1] + 1) & (run[m[1:]] == run[m[:-1]])
-    # rate groups: a new group where the filament per mm jumps by more than 2 x rate_tol
-    # (segments shorter than the path tolerance merge whatever their rate, as in the reducer)
-    rel = np.zeros(m.size)
-    rel[1:] = np.abs(e[1:] - e[:-1]) / np.maximum(np.minimum(np.abs(e[1:]), np.abs(e[:-1])), 1e-12)
-    jump = rel > 2 * rate_tol
+    # rate groups: one move cannot hold two neighbouring segments whose filament per m bands
+    # (rate_tol of it plus the E rounding the reducer allows on its length) do not overlap;
+    # segments shorter than the path tolerance merge whatever their rate, as in the reducer
+    band = rate_tol * np.abs(e) + e_resolution_mm / np.maximum(L, 1e-12)
+    jump = np.zeros(m.size, bool)
+    jump[1:] = np.abs(e[1:] - e[:-1]) > band[1:] + band[:-1]
     jump[1:] &= (L[1:] >= path_tol_m) & (L[:-1] >= path_tol_m)
-    new = ~same | jump
-    # curvature at the start vertex of each move (turn / mean adjacent length), corners and
-    # long lines excluded
-    d = np.zeros((m.size, 3))
-    d[:] = base.xyz_m[m] - base.xyz_m[m - 1]
+    # turns at the start vertex of each move
+    d = base.xyz_m[m] - base.xyz_m[m - 1]
     turn = np.zeros(m.size)
     cosang = np.einsum("ij,ij->i", d[1:], d[:-1]) / np.maximum(L[1:] * L[:-1], 1e-30)
     turn[1:] = np.where(same[1:], np.arccos(np.clip(cosang, -1, 1)), 0.0)
+    # a sharp corner whose two segments are longer than the tolerance over its sine is a
+    # target of any path within the tolerance (infill U-turn connectors stand between two)
+    sharp = np.zeros(m.size, bool)
+    sharp[1:] = (turn[1:] >= np.radians(45)) & (
+        np.minimum(L[1:], L[:-1]) * np.sin(np.minimum(turn[1:], np.pi / 2)) > path_tol_m)
+    new = ~same | jump | sharp
+    # curvature: turn / mean adjacent length, on gentle turns of segments shorter than a
+    # shortest move at the feed (a long straight line has no curve)
     mean_len = np.zeros(m.size)
     mean_len[1:] = 0.5 * (L[1:] + L[:-1])
     curve = (turn > 0) & (turn < np.radians(45)) & (mean_len < f * min_s)
@@ -99,11 +107,42 @@ def lower_bound(base, min_s: float, path_tol_m: float, rate_tol: float) -> dict:
     chord = np.where(kappa > 0, 4.0 * np.sqrt(path_tol_m / np.maximum(kappa, 1e-12)), np.inf)
     per_seg = L * np.maximum(1.0 / f, min_s / chord)
     group = np.cumsum(new) - 1
-    g_time = np.bincount(group, weights=per_seg)
-    g_time = np.maximum(g_time, min_s)
     at_feed = float((L / f).sum())
-    rate_only = np.maximum(np.bincount(group, weights=L / f), min_s).sum()
-    return {"at_feed_s": at_feed, "bound_s": float(g_time.sum()),
-            "extra_bound_s": float(g_time.sum()) - at_feed,
-            "extra_rate_only_s": float(rate_only) - at_feed,
-            "groups": int(group[-1] + 1) if group.size else 0}
+    groups_only = float(np.maximum(np.bincount(group, weights=L / f), min_s).sum())
+    with_curves = float(np.maximum(np.bincount(group, weights=per_seg), min_s).sum())
+    return {"at_feed_s": at_feed, "extra_groups_s": groups_only - at_feed,
+            "extra_bound_s": with_curves - at_feed, "groups": int(group[-1] + 1) if group.size else 0,
+            "rate_jumps": int(jump.sum()), "sharp_corners": int(sharp.sum())}
+
+
+def main() -> None:
+    """The least extra time (lower_bound) of G-code files, planned without reduction:
+    python experiments/move_time.py FILE.gcode [--machine NAME] ..."""
+    import argparse
+    from dataclasses import replace
+    from planner.collision import CollisionOptions
+    from planner.pipeline import PlanOptions, plan_gcode
+    from planner.reduce import ReduceOptions
+
+    ap = argparse.ArgumentParser(description=main.__doc__.splitlines()[0])
+    ap.add_argument("gcode", nargs="+")
+    ap.add_argument("--machine", default=None)
+    a = ap.parse_args()
+    ro = ReduceOptions()
+    # the extruding rows (positions, feeds, filament) do not depend on the collision check
+    opts = PlanOptions(reduce=replace(ro, enabled=False), machine=a.machine,
+                       collision=CollisionOptions(enabled=False))
+    for f in a.gcode:
+        res = plan_gcode(f, opts)
+        lb = lower_bound(res.trajectory, ro.min_move_ms * 1e-3, ro.path_tol_mm * 1e-3,
+                         ro.rate_tol)
+        cyc = res.timing.cycle_s if res.timing is not None else float("nan")
+        print(f"{f}: cycle {cyc:.1f} s; at the feeds {lb['at_feed_s']:.1f} s; least extra "
+              f"{lb['extra_groups_s']:.1f} s ({100 * lb['extra_groups_s'] / cyc:.2f} % of the "
+              f"cycle) from {lb['rate_jumps']:,} rate jumps and {lb['sharp_corners']:,} sharp "
+              f"corners, {lb['extra_bound_s']:.1f} s ({100 * lb['extra_bound_s'] / cyc:.2f} %) "
+              f"with curves")
+
+
+if __name__ == "__main__":
+    main()

@@ -108,7 +108,7 @@ def main() -> None:
         raise SystemExit(f"no G-code under {a.data}")
     print("| file | targets before / after | moves/s p50 / p99 / max (before p99) | shortest move ms "
           "| max deviation mm / deg | short moves slowed | modules | cycle s before -> after | "
-          "change | extra s: minimum / accelerations / travel | least extra s: rate rule / + curves | "
+          "change | extra s: minimum / accelerations / travel | least extra s: rate, corners / + curves | "
           "refit chains (moves before -> after) | "
           "hops over beads 0.25 / 0.45 mm | retracts / primes at standstill (s) | "
           "RAPID warnings |")
@@ -141,7 +141,7 @@ def main() -> None:
               f"{rep.max_orient_dev_deg:.3f} | {rep.short_moves_slowed:,} | {modules} | "
               f"{c0:.1f} -> {c1:.1f} | {100 * (c1 / c0 - 1):+.2f} % | "
               f"{bd['minimum_s']:.1f} / {accel:+.1f} / {bd['other_s'] + bd['path_s']:+.1f} | "
-              f"{lb['extra_rate_only_s']:.1f} / {lb['extra_bound_s']:.1f} | "
+              f"{lb['extra_groups_s']:.1f} / {lb['extra_bound_s']:.1f} | "
               f"{rep.refit_stretches:,} ({rep.refit_moves_before:,} -> {rep.refit_moves_after:,}) | "
               f"{hops_over_beads(traj, 0.25)} / {hops_over_beads(traj, 0.45)} | "
               f"{res.actions.retracts:,} / {res.actions.primes:,} ({res.actions.standstill_s:.1f}) | "

@@ -35,7 +35,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=float, default=165.0)
     ap.add_argument("--nonplanar", type=int, default=10)
-    ap.add_argument("--method", default="delaunay")
+    ap.add_argument("--method", default="fit", help="our method: fit (default) or delaunay")
     ap.add_argument("--surface", default="sphere")
     ap.add_argument("--outline", default="ring")
     ap.add_argument("--base", type=int, default=2, help="planar base layers")

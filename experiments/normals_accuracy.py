@@ -38,7 +38,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=float, default=40.0)
     ap.add_argument("--noise", type=float, nargs="*", default=[0.0, 0.02])
-    ap.add_argument("--method", default="delaunay", help="our method: delaunay (default) or fit")
+    ap.add_argument("--method", default="fit", help="our method: fit (default) or delaunay")
     ap.add_argument("--no-vases", action="store_true", help="leave out the spiral vase rows")
     a = ap.parse_args()
     print("| surface | outline | z noise mm | seed: interior mean / p99 / max | seed: outline p99 / max "

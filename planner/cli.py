@@ -59,11 +59,12 @@ def _add_machine_option(p) -> None:
 
 def _add_normal_options(p) -> None:
     g = p.add_argument_group("normals")
-    g.add_argument("--normal-method", choices=("delaunay", "fit"), default="delaunay",
-                   help="delaunay: angle-weighted per-layer mesh (default); fit: local plane fit "
-                        "over --fit-radius, robust to noisy coordinates")
-    g.add_argument("--fit-radius", type=float, default=1.5, metavar="MM",
-                   help="radius of the local fit (mm, with --normal-method fit)")
+    g.add_argument("--normal-method", choices=("fit", "delaunay"), default="fit",
+                   help="fit: local quadric fit over --fit-radius (default); delaunay: angle-"
+                        "weighted per-layer mesh. Either way a layer with z noise switches to "
+                        "a wider fit by itself and says so")
+    g.add_argument("--fit-radius", type=float, default=1.0, metavar="MM",
+                   help="radius of the local fit on clean layers (mm; the mesh's outline points)")
     g.add_argument("--verify", action="store_true",
                    help="the seed's check: chords to the nearest x/y neighbours must be "
                         "perpendicular to the normal (|dot| < 0.15), else use the neighbour mean")

@@ -253,20 +253,35 @@ _COMMENT_RE = re.compile(rb"\([^)\n]*\)?|[;*][^\n]*")
 
 def _strip_comments(block: bytes, a: np.ndarray, nl: np.ndarray) -> bytes:
     """block with every comment blanked: `;` or `*` (checksum) to the end of the line, `( )`.
-    Without parentheses this is a mask over the bytes (the regex substitution costs a fifth of the
-    reading on slicer files, which comment every line); lengths, so positions, stay."""
-    if b"(" in block:
-        return _COMMENT_RE.sub(b" ", block)
+    A mask over the bytes, so lengths and positions stay (the regex substitution over a whole
+    block costs a third of the reading on slicer files, which comment every line); only lines
+    with a `(` outside a `;` comment go through the regex, and a block full of them (CAM files
+    writing `( )` comments on every line) goes through it whole."""
     starts = np.flatnonzero((a == 59) | (a == 42))
-    if starts.size == 0:
+    opens = np.flatnonzero(a == 40)
+    if starts.size == 0 and opens.size == 0:
         return block
-    line = np.searchsorted(nl, starts)
-    first = starts[np.concatenate(([True], line[1:] != line[:-1]))]
-    ends = np.append(nl, a.size)[np.searchsorted(nl, first)]   # one per line: no repeats
-    edge = np.zeros(a.size + 1, np.int8)
-    edge[first] = 1
-    edge[ends] -= 1                                        # a line's newline ends its comment
-    inside = np.cumsum(edge[:-1], dtype=np.int8).view(bool)   # 0 or 1: one comment per line
+    inside = np.zeros(a.size, bool)
+    if starts.size:
+        line = np.searchsorted(nl, starts)
+        first = starts[np.concatenate(([True], line[1:] != line[:-1]))]
+        ends = np.append(nl, a.size)[np.searchsorted(nl, first)]   # one per line: no repeats
+        edge = np.zeros(a.size + 1, np.int8)
+        edge[first] = 1
+        edge[ends] -= 1                                        # a line's newline ends its comment
+        inside = np.cumsum(edge[:-1], dtype=np.int8).view(bool)   # 0 or 1: one comment per line
+    opens = opens[~inside[opens]]
+    if opens.size:
+        lines = np.unique(np.searchsorted(nl, opens))
+        if lines.size > max(64, nl.size // 64):
+            return _COMMENT_RE.sub(b" ", block)
+        line_end = np.append(nl, a.size)
+        line_start = np.concatenate(([0], nl + 1))
+        for li in lines.tolist():
+            s, e = int(line_start[li]), int(line_end[li])
+            inside[s:e] = False
+            for m in _COMMENT_RE.finditer(block, s, e):
+                inside[m.start():m.end()] = True
     return np.where(inside, np.uint8(32), a).tobytes()
 
 

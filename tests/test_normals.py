@@ -246,7 +246,7 @@ def test_wide_fit_per_cell_matches_the_fit_per_point():
     """The noise-averaging fit is solved once per cell of a quarter radius; each point evaluates
     its cell's polynomial at its own position: as accurate as solving at every point."""
     from scipy.spatial import cKDTree
-    from planner.normals.sheet import _fit_at_centres, _quadric_fit
+    from planner.normals.fit import fit_at_centres as _fit_at_centres, quadric_fit as _quadric_fit
     part = make_part("sine", "square", size_mm=40.0, noise_mm=0.02, n_nonplanar=1)
     rows = part.points()
     top = part.point_layer(rows) == int(np.flatnonzero(part.nonplanar_layer)[-1])
@@ -334,13 +334,18 @@ def _noise_note(nr) -> float | None:
 
 
 def test_clean_short_wave_raises_no_noise_alarm_and_noisy_one_does(short_wave):
-    """The file's rounding (0.001 mm: 0.0003 mm rms) is no noise: the clean wave keeps the mesh
-    and its accuracy; the same wave with 0.01 mm z noise switches and names about that noise."""
+    """The file's rounding (0.001 mm: 0.0003 mm rms) is no noise: the clean wave keeps the 1 mm
+    fit, as accurate as the mesh within 0.05 deg on average and better at the p99 (its third-order
+    shape is the worst case of the table's surfaces); the same wave with 0.01 mm z noise switches
+    and names about that noise."""
     clean = short_wave(0.0)
     nr = estimate_normals(clean.to_toolpath())
     assert _noise_note(nr) is None, nr.warnings
     s = score_normals(clean, nr.rows, nr.normal).summary()["interior"]
-    assert s["mean"] <= 0.2 and s["p99"] <= 1.0, s
+    mesh = estimate_normals(clean.to_toolpath(), NormalOptions(method="delaunay"))
+    m = score_normals(clean, mesh.rows, mesh.normal).summary()["interior"]
+    assert s["mean"] <= m["mean"] + 0.05 and s["p99"] <= m["p99"], (s, m)
+    assert s["mean"] <= 0.25 and s["p99"] <= 1.0, s
     noisy = short_wave(0.01)
     nn = estimate_normals(noisy.to_toolpath())
     sigma = _noise_note(nn)
@@ -365,3 +370,31 @@ def test_stacked_sheets_under_one_layer_comment_get_their_sheet_normals():
     ref = score_normals(part, *(lambda x: (x.rows, x.normal))(estimate_normals(tp))).summary()
     assert s["interior"]["mean"] <= ref["interior"]["mean"] + 0.01
     assert s["interior"]["max"] <= 2 * ref["interior"]["max"] + 0.1
+
+
+def test_compiled_fit_matches_a_direct_weighted_least_squares():
+    """The compiled normal equations against numpy's lstsq on the same neighbours and weights."""
+    from scipy.spatial import cKDTree
+    from planner.normals.fit import quadric_fit
+    rng = np.random.default_rng(7)
+    xy = rng.uniform(0, 10, (3000, 2))
+    z = 0.2 * xy[:, 0] - 0.1 * xy[:, 1] + 0.03 * xy[:, 0] ** 2 + 0.02 * xy[:, 0] * xy[:, 1]
+    cloud = np.column_stack((xy, z + rng.normal(0, 0.01, len(z))))
+    tree = cKDTree(xy)
+    query = cloud[rng.choice(len(cloud), 40, replace=False)]
+    radius = 1.5
+    for sharp in (False, True):
+        f = quadric_fit(cloud, tree, query, radius, k=400, sharp=sharp, residuals=True)
+        for q, n in zip(query, f.normal):
+            idx = tree.query_ball_point(q[:2], radius)
+            d = np.linalg.norm(cloud[idx, :2] - q[:2], axis=1) / radius
+            w = (1 - d * d) ** (2 if sharp else 1) + 1e-3
+            u, v = (cloud[idx, 0] - q[0]) / radius, (cloud[idx, 1] - q[1]) / radius
+            a = np.column_stack((np.ones_like(u), u, v, u * u, u * v, v * v)) * np.sqrt(w)[:, None]
+            # the fit's ridge as extra rows: 1e-6 on the slope, 1e-4 on the quadric terms
+            ridge = np.diag(np.sqrt(w.sum() * np.array([0, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4])))
+            b = np.concatenate(((cloud[idx, 2] - q[2]) * np.sqrt(w), np.zeros(6)))
+            beta = np.linalg.lstsq(np.vstack((a, ridge)), b, rcond=None)[0]
+            g = beta[1:3] / radius
+            ref = np.array([-g[0], -g[1], 1.0]) / np.sqrt(1 + g @ g)
+            assert np.degrees(np.arccos(min(1.0, float(n @ ref)))) < 1e-3

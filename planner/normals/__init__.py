@@ -4,7 +4,7 @@ n is the unit vector perpendicular to the path tangent that points from the mate
 the bead to the bead. Two stages, data flowing one way:
 
 - `sheet`: per layer, the normal of the sheet the layer lies on (planar layers exactly (0, 0, 1);
-  non-planar ones from an XY Delaunay mesh or a local fit). Where a layer is a sheet lying on the
+  non-planar ones from a local fit (`fit`) or an XY Delaunay mesh). Where a layer is a sheet on the
   part this is the deposition direction.
 - `walls`: where a layer is not such a sheet (a wall, a continuous spiral vase, a lone track: its
   points lie on a steep surface or have no sheet around them), the direction from the point

@@ -1,22 +1,24 @@
 """Sheet normals of every extrusion point, layer by layer (the walls stage then replaces them
 where a layer is not a sheet lying on the part: see `planner.normals`).
 
-Planar layers get exactly (0, 0, 1). A non-planar layer is a height field over the bed, so its
-points are meshed by an XY Delaunay triangulation (plus points resampled along long segments, used
-for estimation only; one point per XY position, so retraced lines add nothing). Triangles that
-bridge holes or gaps (edges longer than a few line widths) and slivers are dropped; a vertex
-normal is the angle-weighted mean of its triangles' normals. Where a vertex's fan of triangles is
+Planar layers get exactly (0, 0, 1). A non-planar layer is a height field over the bed. With the
+default method "fit" every point gets a local weighted least-squares height fit (`fit`) of its XY
+neighbours within `fit_radius_mm` (estimation points resampled along long segments included; one
+point per XY position, so retraced lines add nothing): a quadric where the disc holds two points
+per term, narrow weights; a point whose neighbours lie on one line is fitted over twice the
+radius. Method "delaunay" meshes the points by an XY Delaunay triangulation instead: triangles
+that bridge holes or gaps (edges longer than a few line widths) and slivers are dropped; a vertex
+normal is the angle-weighted mean of its triangles' normals; where a vertex's fan of triangles is
 not closed (the outline, hole edges, the mouth of a U) the one-sided fan is biased by curvature,
-so those points get a local quadric fit of their neighbours instead.
+so those points get the local fit instead.
 
-Method "fit" fits a quadric height field over `fit_radius_mm` around every point (KD-tree
-neighbours, weighted least squares, batched solves); it averages z noise away. With the default
-"delaunay" a layer whose measured z roughness exceeds `noise_switch_mm` switches to the fit, with a
-radius chosen from the measured noise and point density (a warning says so); a wide fit is solved
-once per cell of a quarter radius. The roughness is the smaller residual of a quadric over 1.5 mm
-and a cubic over about 60 points: the surface's own shape shrinks with the order, noise does not.
-A layer of several runs that stands up (walls) or reads as noisy with points over others is first
-split into passes (`passes`): stacked sheets under one layer comment, each estimated on its own.
+Either way a layer whose measured z roughness exceeds `noise_switch_mm` switches to a wider fit
+(a cubic), with a radius chosen from the measured noise and point density (a warning says so); a
+wide fit is solved once per cell of a quarter radius. The roughness is the smaller residual of a
+quadric over 1.5 mm and a cubic over about 60 points: the surface's own shape shrinks with the
+order, noise does not. A layer of several runs that stands up (walls) or reads as noisy with
+points over others is first split into passes (`passes`): stacked sheets under one layer comment,
+each estimated on its own.
 
 The seed's two corrections are options: `verify` (chords to the nearest x / y neighbours must be
 perpendicular to the normal, else the neighbours' mean normal) and `border_mm` (normals within this
@@ -34,6 +36,7 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from ..progress import Progress
 from ..toolpath import Toolpath
+from .fit import fit_at_centres as _fit_at_centres, quadric_fit as _quadric_fit
 from .passes import split_passes
 from .walls import STEEP_NZ, WALL_LAYER_SHARE, deposition_on_walls, layer_standing, wall_points
 
@@ -42,8 +45,8 @@ UP = np.array([0.0, 0.0, 1.0])
 
 @dataclass(frozen=True)
 class NormalOptions:
-    method: str = "delaunay"          # "delaunay" | "fit"
-    fit_radius_mm: float = 1.5        # radius of the local fit (method fit, outline points)
+    method: str = "fit"               # "fit" | "delaunay"
+    fit_radius_mm: float = 1.0        # radius of the local fit (method fit; the mesh's outline points)
     verify: bool = False              # the seed's chord check
     verify_dot: float = 0.15          # |n . chord| must stay below this
     border_mm: float = 0.0            # the seed's border filter band (0 = off)
@@ -119,140 +122,6 @@ def _ranges(layers: list[int]) -> str:
         if x is not None:
             a = b = x
     return ", ".join(out)
-
-
-# ---- local quadric fit ----------------------------------------------------------------------------
-
-def _neighbour_k(tree: cKDTree, xy: np.ndarray, radius: float) -> int:
-    """Neighbours to ask for so that a radius-r disc is covered (from the sampled point density)."""
-    n = len(xy)
-    if n <= 16:
-        return n
-    probe = xy[np.linspace(0, n - 1, min(n, 256)).astype(np.int64)]
-    d, _ = tree.query(probe, k=16)
-    rho = 15.0 / (np.pi * max(float(np.median(d[:, -1])), 1e-4) ** 2)   # floor: coincident points
-    return int(min(n, max(16, min(512, np.ceil(1.3 * rho * np.pi * radius**2) + 6))))
-
-
-@dataclass(frozen=True)
-class _Fit:
-    normal: np.ndarray      # (q, 3)
-    rms: np.ndarray         # (q,) weighted residual rms of the quadric (mm)
-    count: np.ndarray       # (q,) neighbours within the radius
-    offset: np.ndarray      # (q,) |weighted centroid - query| / radius: one-sided neighbourhoods
-
-
-_EXPONENTS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3))
-
-
-def _quadric_fit(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: float,
-                 k: int | None = None, chunk: int = 20000, cubic: bool = False,
-                 coef: np.ndarray | None = None, residuals: bool = False) -> _Fit:
-    """Weighted least-squares height field z = c + g.(dx,dy) + quadratic (+ cubic) terms around
-    each query point. The quadratic terms take curvature out of the slope; cubic ones also the
-    third-order bias that a wide (noise-averaging) radius picks up, at the price of more variance.
-    `coef` (q, terms), if given, receives the fitted coefficients (in units of the radius);
-    `rms` is computed only with `residuals` (NaN otherwise).
-
-    Neighbours with their own ridge keep thin (collinear) neighbourhoods solvable: the slope across a
-    single line of points stays 0, so its normal is the vertical tilted only along the line."""
-    q = len(query)
-    k = k or _neighbour_k(tree, cloud[:, :2], radius)
-    k = max(1, min(k, len(cloud)))
-    normal = np.empty((q, 3))
-    rms, count, offset = np.empty(q), np.empty(q), np.empty(q)
-    pad = np.vstack((cloud, np.zeros((1, 3))))
-    chunk = max(64, min(chunk, 250_000 // k))      # keep the (chunk, k) power arrays in cache-sized pieces
-    for a in range(0, q, chunk):
-        qq = query[a:a + chunk]
-        d, idx = tree.query(qq[:, :2], k=k, distance_upper_bound=radius)
-        d, idx = d.reshape(len(qq), -1), idx.reshape(len(qq), -1)
-        ok = np.isfinite(d)
-        w = np.where(ok, 1.0 - (np.where(ok, d, 0.0) / radius) ** 2, 0.0) + ok * 1e-3
-        nb = pad[idx]
-        u = (nb[..., 0] - qq[:, None, 0]) / radius
-        v = (nb[..., 1] - qq[:, None, 1]) / radius
-        dz = np.where(ok, nb[..., 2] - qq[:, None, 2], 0.0)
-        u, v = np.where(ok, u, 0.0), np.where(ok, v, 0.0)
-        # the normal equations from weighted moments sum(w u^i v^j): monomial products share
-        # them (28 sums for the cubic's 10 x 10 system) and no (chunk, k, terms) design matrix
-        # or batched product of tiny matrices is built
-        ex = _EXPONENTS[:10 if cubic else 6]
-        p = len(ex)
-        top = 2 * max(i + j for i, j in ex)
-        upow, vpow = [np.ones_like(u)], [np.ones_like(v)]
-        for _ in range(top):
-            upow.append(upow[-1] * u)
-            vpow.append(vpow[-1] * v)
-        wu = [w * x for x in upow]
-        mom = {(i, j): np.einsum("qk,qk->q", wu[i], vpow[j])
-               for i in range(top + 1) for j in range(top + 1 - i)}
-        M = np.empty((len(qq), p, p))
-        for x, (i1, j1) in enumerate(ex):
-            for y, (i2, j2) in enumerate(ex):
-                M[:, x, y] = mom[i1 + i2, j1 + j2]
-        rhs = np.stack([np.einsum("qk,qk->q", wu[i] * vpow[j], dz) for i, j in ex], axis=1)
-        sw = w.sum(axis=1)
-        cnt = ok.sum(axis=1)
-        # higher terms need a spread of points; small neighbourhoods fall back to a plane
-        ridge = np.empty((len(qq), p))
-        ridge[:, 0] = 0.0
-        ridge[:, 1:3] = 1e-4
-        ridge[:, 3:] = np.where(cnt >= 4 * p, 1e-4, 1e4)[:, None]
-        M[:, np.arange(p), np.arange(p)] += ridge * sw[:, None]
-        beta = np.linalg.solve(M, rhs[..., None])[..., 0]
-        if coef is not None:
-            coef[a:a + len(qq)] = beta
-        g = beta[:, 1:3] / radius
-        normal[a:a + len(qq)] = _unit(np.column_stack((-g[:, 0], -g[:, 1], np.ones(len(qq)))))
-        if residuals:
-            res = dz - sum(beta[:, t, None] * upow[i] * vpow[j] for t, (i, j) in enumerate(ex))
-            dof = np.maximum(cnt - p, 1) / np.maximum(cnt, 1)
-            rms[a:a + len(qq)] = np.sqrt(np.sum(w * res * res, axis=1) / sw / dof)
-        else:
-            rms[a:a + len(qq)] = np.nan
-        count[a:a + len(qq)] = cnt
-        cu, cv = np.sum(w * u, axis=1) / sw, np.sum(w * v, axis=1) / sw
-        offset[a:a + len(qq)] = np.hypot(cu, cv)
-    return _Fit(normal, rms, count, offset)
-
-
-_CENTRE_OFFSET = 0.1     # a cell's fit this one-sided (centroid offset / radius) is solved per point
-_CENTRE_RMS = 1.5        # ... and one whose residual is this many times the layer's median
-
-
-def _fit_at_centres(cloud: np.ndarray, tree: cKDTree, query: np.ndarray, radius: float,
-                    cubic: bool) -> _Fit:
-    """`_quadric_fit` for a wide radius, solved once per grid cell of radius / 4 (at one query point
-    of the cell) instead of at every point: each point takes the slope of its nearest centre's
-    polynomial at its own position. A wide fit's polynomial holds over a quarter radius, and its
-    neighbour lists are what cost."""
-    cell = radius / 4.0
-    key = np.floor(query[:, :2] / cell).astype(np.int64)
-    key -= key.min(axis=0)
-    _, first = np.unique(key[:, 0] * (int(key[:, 1].max()) + 1) + key[:, 1], return_index=True)
-    centres = query[np.sort(first)]
-    beta = np.empty((len(centres), 10 if cubic else 6))
-    f = _quadric_fit(cloud, tree, centres, radius, cubic=cubic, coef=beta, residuals=True)
-    _, near = cKDTree(centres[:, :2]).query(query[:, :2], k=1)
-    u = (query[:, 0] - centres[near, 0]) / radius
-    v = (query[:, 1] - centres[near, 1]) / radius
-    b = beta[near]
-    gu = b[:, 1] + 2 * b[:, 3] * u + b[:, 4] * v
-    gv = b[:, 2] + b[:, 4] * u + 2 * b[:, 5] * v
-    if cubic:
-        gu += 3 * b[:, 6] * u * u + 2 * b[:, 7] * u * v + b[:, 8] * v * v
-        gv += b[:, 7] * u * u + 2 * b[:, 8] * u * v + 3 * b[:, 9] * v * v
-    normal = _unit(np.column_stack((-gu / radius, -gv / radius, np.ones(len(query)))))
-    rms, count, offset = f.rms[near], f.count[near], f.offset[near]
-    # near the outline a one-sided polynomial, and at a crease of the surface (a residual well
-    # above the layer's typical one) a misfitting one, does not hold a quarter radius away:
-    # solve at those points themselves
-    edge = np.flatnonzero((offset > _CENTRE_OFFSET) | (rms > _CENTRE_RMS * np.median(f.rms)))
-    if len(edge):
-        fe = _quadric_fit(cloud, tree, query[edge], radius, cubic=cubic)
-        normal[edge], offset[edge], count[edge] = fe.normal, fe.offset, fe.count
-    return _Fit(normal, rms, count, offset)
 
 
 # ---- Delaunay vertex normals -----------------------------------------------------------------------
@@ -364,6 +233,14 @@ class _Notes:
     passes: list = field(default_factory=list)     # (layer, passes) of layers split into sheets
 
 
+# a layer that passed the noise check has no noise to average: two neighbours per term of the
+# quadric suffice, so a 1 mm disc on a 0.45 mm raster already takes the curvature out of the
+# slope, and narrow weights (sharp) keep the third-order shape's bias down
+_CLEAN_PER_TERM = 2.0
+# centroid offset / radius of a one-sided disc at that radius: the outline's points sit at about
+# 0.2 (their own line runs along the edge), interior ones below 0.1
+_ONE_SIDED = 0.15
+_THIN_SPREAD = 0.1       # neighbours' spread across (/ radius) below which a point is fitted wider
 _CUBIC_SUPPORT = 60      # neighbours a cubic probe fit aims at (4 per term is where its ridge lets go)
 
 
@@ -452,17 +329,17 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
             return split
         # a wall layer: the walls stage gives every point its direction, no sheet to estimate
         return np.tile(UP, (len(pts), 1)), np.ones(len(pts), dtype=bool), stands
-    use_fit = opts.method == "fit"
-    radius = r
-    if not use_fit and opts.noise_switch_mm > 0 and nr >= 30:
+    noisy, radius = False, r
+    if opts.noise_switch_mm > 0 and nr >= 30:
         # roughness of the layer: quadric residual at a spread of sample points (real points only)
+        r_probe = max(r, 1.5)
         rtree = cKDTree(real[:, :2])
         probe = real[np.linspace(0, nr - 1, min(nr, 300)).astype(np.int64)]
-        pf = _quadric_fit(real, rtree, probe, max(r, 1.5), residuals=True)
+        pf = _quadric_fit(real, rtree, probe, r_probe, residuals=True)
         noise = float(np.median(pf.rms))
-        rho = float(np.median(pf.count)) / (np.pi * max(r, 1.5) ** 2)
+        rho = float(np.median(pf.count)) / (np.pi * r_probe ** 2)
         if noise > opts.noise_switch_mm:
-            noise = min(noise, _shape_free_noise(real, rtree, probe, rho, r))
+            noise = min(noise, _shape_free_noise(real, rtree, probe, rho, r_probe))
         if noise > opts.noise_switch_mm and runs is not None and stands.any():
             # sheets stacked a layer apart read as noise of half a layer, and some of their
             # points stand over others (noise alone does not): passes first
@@ -470,16 +347,26 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
             if split is not None:
                 return split
         if noise > opts.noise_switch_mm:
-            use_fit = True
+            noisy = True
             # slope noise of a quadric disc fit ~ 2 sigma / (r^2 sqrt(pi rho)); the cubic fit used
             # here (wide discs would bend the slope by third-order terms) needs ~1.67 x that radius
             want = 1.67 * np.sqrt(2 * noise / (opts.noise_slope_rad * np.sqrt(np.pi * rho)))
-            radius = float(np.clip(want, r, 4 * r))
+            radius = float(np.clip(want, r_probe, 4 * r_probe))
             notes.noisy.append((layer, noise, radius))
-    if use_fit:
-        fit = _fit_at_centres if radius >= 2.0 * opts.fit_radius_mm else _quadric_fit
-        f = fit(cloud, tree, real, radius, cubic=opts.method != "fit")
+    if noisy:
+        fit = _fit_at_centres if radius >= 3.0 else _quadric_fit
+        f = fit(cloud, tree, real, radius, cubic=True)
         return f.normal[inv], (f.offset > 0.3)[inv], stands
+    if opts.method == "fit":
+        f = _quadric_fit(cloud, tree, real, r, per_term=_CLEAN_PER_TERM, sharp=True)
+        normal, offset = f.normal, f.offset
+        # a point whose disc holds one line of points (lines further apart than the radius, a
+        # lone line) has no slope across it: those points are fitted over twice the radius
+        sparse = np.flatnonzero(f.spread < _THIN_SPREAD)
+        if sparse.size:
+            fs = _quadric_fit(cloud, tree, real[sparse], 2 * r, per_term=_CLEAN_PER_TERM, sharp=True)
+            normal[sparse], offset[sparse] = fs.normal, fs.offset
+        return normal[inv], (offset > _ONE_SIDED)[inv], stands
     mesh = _mesh_normals(cloud, opts)
     if mesh is None:
         notes.mesh_failed.append(layer)

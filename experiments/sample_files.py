@@ -13,6 +13,8 @@ from pathlib import Path
 from planner.errors import InputError
 from planner.pipeline import PlanOptions, plan_gcode
 
+from collision_samples import MACHINES   # the machine each 5-axis sample file was written for
+
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "gcode"
 
 
@@ -43,8 +45,12 @@ def main() -> None:
             res = plan_gcode(f, opts)
         except InputError as e:  # a file the planner refuses: say why, then plan it repaired
             print(f"| {name} | refused (exit 2): {e.message} |" + " |" * 14)
-            name += " (--fix-z-drops)"
-            res = plan_gcode(f, replace(opts, fix_z_drops=True))
+            if f.name in MACHINES:      # a 5-axis file: with the machine it was written for
+                name += f" (--machine {MACHINES[f.name]})"
+                res = plan_gcode(f, replace(opts, machine=MACHINES[f.name]))
+            else:
+                name += " (--fix-z-drops)"
+                res = plan_gcode(f, replace(opts, fix_z_drops=True))
         el = time.perf_counter() - t
         o, tr = res.orient, res.timing
         timing = (f"{100 * tr.within_tol_fraction:.1f} % | {100 * tr.ramp_fraction:.1f} % | "

@@ -19,8 +19,10 @@ number of passes grows with the logarithm of the longest merge):
 3. with the robot's forward kinematics given, chains of short moves that neither step removes
    get new targets spaced along the original path (planner/refit.py), where that stays within
    the tolerances and takes less time with the minimum;
-4. a short move left keeps its geometry and gets the feed that makes it last `min_move_s` (no
-   speed floor: a zero-length move lasts it over the timing stage's 1 um path).
+4. a short move left keeps its geometry and gets the feed that makes it last `min_move_s` (a
+   zero-length move over the timing stage's 1 um path), except a move shorter than the path
+   tolerance next to a point inside a bead: it keeps path_tol / min_move_s (1 mm/s), since a
+   slower nozzle stands in the bead, and is counted as under the minimum.
 
 Only interior targets of a run go: a run's start point, its last target, rows where the layer,
 the IK branch or the reachability changes stay. Kept rows keep their orient-stage pose and joints
@@ -69,6 +71,8 @@ class ReduceReport:
     max_orient_dev_deg: float
     max_rate_dev: float            # relative, filament per mm
     short_moves_slowed: int        # short moves kept, with a feed that makes them last the minimum
+    short_moves_under_minimum: int = 0  # of them shorter than the path tolerance inside a bead:
+    #                                     kept at path_tol / min_move, so under the minimum
     refit_stretches: int = 0       # chains of short moves given new targets (planner/refit.py)
     refit_moves_before: int = 0    # ... their moves before
     refit_moves_after: int = 0     # ... and after
@@ -310,25 +314,38 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions(),
     # it takes min_move_s at (TCP speed <= feed in the timing stage); the extrusion rate follows
     # the real speed, so the bead stays right. These are mostly infill U-turns, where the robot
     # slows down anyway
-    capped = 0
+    capped = under = 0
     if opts.enabled and opts.min_move_ms > 0:
         length = np.zeros(len(fields["xyz_m"]))
         length[1:] = np.linalg.norm(np.diff(fields["xyz_m"], axis=0), axis=1)
-        # no floor: a 0.03 mm step of a 5-axis bead at 2 mm/s was a 16 ms move inside a run
-        # (and a G93 file asks for 2 m/s beads on 0.4 mm moves, which 20 ms brings to 20 mm/s);
-        # a zero-length move (a run of one point, a turn on the spot) lasts the minimum over
-        # the timing stage's 1 um path
-        cap = np.maximum(length, _MIN_SEG_M) / (opts.min_move_ms * 1e-3)
-        slow = fields["extrude"] & (cap < fields["feed_m_s"])
+        # a zero-length move (a run of one point) lasts the minimum over the timing stage's
+        # 1 um path. The one floor: a move shorter than the path tolerance next to a point
+        # inside a bead keeps path_tol / min_move (1 mm/s): slower, the nozzle would stand in
+        # the bead (a 4 um step that the rate rule keeps from merging would crawl at 0.2 mm/s);
+        # such a move lasts less than the minimum and is counted. No floor relative to the
+        # feed: a G93 file asks for 2 m/s beads on 0.4 mm moves, which 20 ms brings to 20 mm/s
+        min_s = opts.min_move_ms * 1e-3
+        ext_f = fields["extrude"]
+        run_f = np.asarray(fields["run"])
+        inside = np.zeros(ext_f.size, bool)          # a row with extruding moves on both sides
+        inside[1:-1] = ext_f[1:-1] & ext_f[2:] & (run_f[2:] == run_f[1:-1])
+        touches = inside.copy()                      # the move arriving here starts or ends there
+        touches[1:] |= inside[:-1]
+        floor = np.where(touches & (length < opts.path_tol_mm * 1e-3),
+                         opts.path_tol_mm * 1e-3 / min_s, 0.0)
+        cap = np.maximum(np.maximum(length, _MIN_SEG_M) / min_s, floor)
+        slow = ext_f & (cap < fields["feed_m_s"])
         slow[0] = False
         capped = int(slow.sum())
+        under = int((slow & (floor > np.maximum(length, _MIN_SEG_M) / min_s)).sum())
         fields["feed_m_s"] = np.where(slow, cap, fields["feed_m_s"])
     out = replace(traj, **fields)
     rep = ReduceReport(
         targets_before=M, targets_after=len(out), dropped_tolerance=n_tol,
         dropped_short=n_short, max_path_dev_mm=max(mp, sp, rf.max_path_dev_m) * 1e3,
         max_orient_dev_deg=float(np.degrees(max(mo, so, rf.max_orient_dev_rad))),
-        max_rate_dev=mr, short_moves_slowed=capped, refit_stretches=int(rf.a.size),
+        max_rate_dev=mr, short_moves_slowed=capped, short_moves_under_minimum=under,
+        refit_stretches=int(rf.a.size),
         refit_moves_before=int((rf.b - rf.a).sum()), refit_moves_after=int(rf.n.sum()))
     return out, rep
 

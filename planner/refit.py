@@ -6,18 +6,22 @@ A curve sliced into 1.05 mm chords at 60 mm/s takes 17.5 ms a move; merging two 
 keeps every one and slows each to the minimum. Targets that are not original points do better:
 the same stretch resampled into 1.2 mm chords stays 0.011 mm off the curve and runs at the feed.
 
-A stretch is a chain of consecutive short moves inside one run whose inner targets may all go
-(`reduce._interior`). Its original polyline (every row of the orient stage, not only the kept
-ones) is resampled at n equal steps of arc length, n the fewest that give moves of at least
-`min_move_s` at the stretch's feed, then one more at a time while the new polyline is outside
-the tolerances and has fewer moves than the stretch. A new target lies on an original segment:
+A stretch is a chain of consecutive moves inside one run that holds a short move (the short
+moves and one neighbouring move on either side no longer than three shortest moves), joined
+where the kept target between two moves may go (`reduce._interior`), in pieces of about eight
+moves. Its original polyline (every row of the orient stage, not only the kept ones) is
+resampled at n equal steps of arc length: n the fewest that give moves of at least `min_move_s`
+at the stretch's feed, then one more at a time, then by bisection up to the most moves that
+could still take less time than the stretch does now (each move counted at max(min_move_s,
+length / feed)). A new target lies on an original segment:
 its joints are interpolated linearly between the segment's ends and its pose is their forward
 kinematics, so FK(q) = pose holds exactly on every row, and the joints stay inside the limits
 and on the branch of both ends. Accepted where every original point of the stretch is within
 `path_tol` of the new polyline, its tool axis within `orient_tol` of the axis the controller
 interpolates there, every new target within both of the original path, and every original
 segment's filament per mm within `rate_tol` of each new move it overlaps (with the reduction's
-allowances for the G-code's E rounding and for segments shorter than the path tolerance). The
+allowances for the G-code's E rounding and for segments shorter than the path tolerance), and
+where the stretch then takes less time. The
 filament of the stretch is split by arc length, so each new move carries what the original
 path lays along it and the stretch's total is exact.
 """
@@ -146,7 +150,6 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
     # the fewest moves that are all long enough (no more than the chain has), then more
     n0 = np.clip(np.floor(lam / need).astype(np.int64), 1, n_cur)
     pending = (fmax <= fmin * (1.0 + rate_tol)) & (lam > 0)
-    inner_rows, inner_owner, inner_start = _spans(ia, ib)
     # bisection on the number of moves between the fewest that are long enough (lo + 1) and
     # the most that could still save time (hi - 1): more moves stay within the tolerances
     # more easily, fewer save more
@@ -154,8 +157,8 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
     hi = np.minimum(n_cur + 1, np.ceil(cost_old / min_s - 1e-9).astype(np.int64))
     trial = n0.copy()
     done_n = np.zeros(A.size, np.int64)
+    dev_path, dev_ori = np.zeros(A.size), np.zeros(A.size)
     recs = []
-    max_path = max_ori = 0.0
     it = 0
     while True:
         act = np.flatnonzero(pending & (hi - lo > 1))
@@ -177,9 +180,8 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
         it += 1
         if ok.any():
             done_n[act[ok]] = n[ok]
+            dev_path[act[ok]], dev_ori[act[ok]] = res["path"][ok], res["ori"][ok]
             recs.append((act, n, ok, res))
-            max_path = max(max_path, float(res["path"][ok].max()))
-            max_ori = max(max_ori, float(res["ori"][ok].max()))
     acc = np.flatnonzero(done_n > 0)
     if acc.size == 0:
         return Refit.empty()
@@ -203,7 +205,7 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
     cat = {key: np.concatenate(v)[order] for key, v in parts.items()}
     return Refit(A[acc], B[acc], done_n[acc], np.concatenate(e_parts)[e_order], fmin[acc],
                  cat["q"], cat["xyz"], cat["quat"], cat["row0"], cat["frac"], cat["src"],
-                 max_path, max_ori)
+                 float(dev_path[acc].max()), float(dev_ori[acc].max()))
 
 
 def _spans(a: np.ndarray, b: np.ndarray):

@@ -136,6 +136,21 @@ def test_tiny_steps_and_points_on_the_spot_last_the_minimum_too():
     assert rep.short_moves_slowed == 2
 
 
+def test_a_step_shorter_than_the_tolerance_inside_a_bead_keeps_1_mm_s():
+    """A 5 um step at another feed (so it merges with neither neighbour) between two lines of
+    one bead: 20 ms would crawl at 0.25 mm/s, a standstill in the bead; it keeps
+    path_tol / min_move = 1 mm/s, lasts 5 ms and is counted as under the minimum."""
+    line = np.array([[0.0, 0, 0], [0.01, 0, 0], [0.010005, 0, 0], [0.01, 0.01, 0]])
+    tr = _traj([line])
+    feed = tr.feed_m_s.copy()
+    feed[2] = 0.02
+    tr = Trajectory(**{**tr.__dict__, "feed_m_s": feed})
+    out, rep = reduce_points(tr, ReduceOptions())
+    assert len(out) == len(tr)
+    assert out.feed_m_s[2] == pytest.approx(0.02e-3 / 0.02)
+    assert rep.short_moves_under_minimum == 1 and rep.short_moves_slowed == 1
+
+
 def _gantry_fk(q):
     """A gantry robot for the refit: joints 1-3 are the TCP's x, y, z, the tool points down."""
     return q[:, :3].copy(), np.tile(DOWN, (q.shape[0], 1))

@@ -107,7 +107,7 @@ def main() -> None:
     if not files:
         raise SystemExit(f"no G-code under {a.data}")
     print("| file | targets before / after | moves/s p50 / p99 / max (before p99) | shortest move ms "
-          "| max deviation mm / deg | short moves slowed | modules | cycle s before -> after | "
+          "| max deviation mm / deg | short moves slowed (under the minimum) | modules | cycle s before -> after | "
           "change | extra s: minimum / accelerations / travel | least extra s: rate, corners / + curves | "
           "refit chains (moves before -> after) | "
           "hops over beads 0.25 / 0.45 mm | retracts / primes at standstill (s) | "
@@ -138,7 +138,8 @@ def main() -> None:
               f"{mv['moves_per_s_p50']:.1f} / {mv['moves_per_s_p99']:.1f} / "
               f"{mv['moves_per_s_max']:.1f} ({mv0['moves_per_s_p99']:.1f}) | "
               f"{mv['shortest_move_ms']:.1f} | {rep.max_path_dev_mm:.4f} / "
-              f"{rep.max_orient_dev_deg:.3f} | {rep.short_moves_slowed:,} | {modules} | "
+              f"{rep.max_orient_dev_deg:.3f} | {rep.short_moves_slowed:,} "
+              f"({rep.short_moves_under_minimum:,}) | {modules} | "
               f"{c0:.1f} -> {c1:.1f} | {100 * (c1 / c0 - 1):+.2f} % | "
               f"{bd['minimum_s']:.1f} / {accel:+.1f} / {bd['other_s'] + bd['path_s']:+.1f} | "
               f"{lb['extra_groups_s']:.1f} / {lb['extra_bound_s']:.1f} | "

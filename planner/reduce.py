@@ -327,8 +327,11 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions(),
         min_s = opts.min_move_ms * 1e-3
         ext_f = fields["extrude"]
         run_f = np.asarray(fields["run"])
-        inside = np.zeros(ext_f.size, bool)          # a row with extruding moves on both sides
-        inside[1:-1] = ext_f[1:-1] & ext_f[2:] & (run_f[2:] == run_f[1:-1])
+        # a row with extruding moves on both sides (a run's first move, from the start point
+        # where the robot stands anyway, is not inside)
+        inside = np.zeros(ext_f.size, bool)
+        inside[1:-1] = (ext_f[:-2] & ext_f[1:-1] & ext_f[2:] & (run_f[2:] == run_f[1:-1])
+                        & (run_f[:-2] == run_f[1:-1]))
         touches = inside.copy()                      # the move arriving here starts or ends there
         touches[1:] |= inside[:-1]
         floor = np.where(touches & (length < opts.path_tol_mm * 1e-3),

@@ -125,15 +125,21 @@ def test_tiny_steps_and_points_on_the_spot_last_the_minimum_too():
     the 1 um path the timing gives a zero-length move, below any fixed speed floor."""
     zig = np.array([[0.0, 0.0, 0], [0.01, 0.0, 0], [0.01, 0.03e-3, 0], [0.0, 0.03e-3, 0]])
     dot = np.array([[0.02, 0.0, 0], [0.02, 0.0, 0]])
-    tr = _traj([zig, dot])
+    # a bead that starts with a zero-length move (the robot stands at its start point anyway)
+    late = np.array([[0.03, 0.0, 0], [0.03, 0.0, 0], [0.04, 0.0, 0]])
+    tr = _traj([zig, dot, late])
+    feed = tr.feed_m_s.copy()
+    feed[7] = 0.02                                 # at its own feed: it merges with nothing
+    tr = Trajectory(**{**tr.__dict__, "feed_m_s": feed})
     out, rep = reduce_points(tr, ReduceOptions())
     seg = np.r_[0, np.linalg.norm(np.diff(out.xyz_m, axis=0), axis=1)]
     ext = out.extrude
     assert len(out) == len(tr)                     # nothing merges
     assert np.all(np.maximum(seg[ext], 1e-6) / out.feed_m_s[ext] >= 0.02 * (1 - 1e-12))
     assert out.feed_m_s[2] == pytest.approx(0.03e-3 / 0.02)
-    assert out.feed_m_s[-1] == pytest.approx(1e-6 / 0.02)
-    assert rep.short_moves_slowed == 2
+    assert out.feed_m_s[5] == pytest.approx(1e-6 / 0.02)
+    assert out.feed_m_s[7] == pytest.approx(1e-6 / 0.02)
+    assert rep.short_moves_slowed == 3 and rep.short_moves_under_minimum == 0
 
 
 def test_a_step_shorter_than_the_tolerance_inside_a_bead_keeps_1_mm_s():

@@ -359,6 +359,10 @@ def _add_plan(sub) -> None:
                    help="tool-axis turn-rate smoothing length: evens out how fast the axis turns "
                         "along the path, which the wrist must accelerate through (mm, 0 = none; "
                         "default 2)")
+    g.add_argument("--max-dev", type=float, default=None, metavar="DEG",
+                   help="the smoothing keeps the tool axis this close to the wanted one (deg, "
+                        "0 = free; default: 3 where the G-code gives the tool directions (5-axis, "
+                        "I J K), free where they are estimated)")
     g.add_argument("--orient", choices=("optimize", "clip", "seed"), default="optimize",
                    help="optimize (default); clip: normal clipped to the tilt cone, no smoothing; "
                         "seed: the seed's rotation about the bed x axis")
@@ -449,6 +453,7 @@ def plan_options(args):
         collision=CollisionOptions(enabled=args.collision, clearance_mm=args.clearance),
         orient=OrientOptions(max_tilt_deg=args.max_tilt, joint_margin_deg=args.joint_margin,
                              wrist_margin_deg=args.wrist_margin, smooth_mm=args.smooth,
+                             max_dev_deg=args.max_dev,
                              curve_mm=args.smooth_turn,
                              method=args.orient, place=args.place),
         normals=_normal_options(args), cell=args.cell, robot=args.robot, tool=args.tool,

@@ -334,3 +334,29 @@ def test_reasons_for_unreachable_points(cell, kw, reason):
     assert rep.unreachable_count == len(traj)
     assert {u["reason"][:len(reason)] for u in rep.unreachable} == {reason}
     assert not any(u["alone_reachable"] for u in rep.unreachable)
+
+
+def test_deviation_bound_holds_the_axis_near_a_sharply_turning_wanted_axis():
+    """A 5-axis file's tool direction that steps by 30 deg: free smoothing spreads the step over
+    its smoothing length; with --max-dev 3 the axis follows it within 3 deg, and the bound changes
+    nothing where the smoothing already stays within it."""
+    from planner.orient.axis import plan_axes
+    s = np.arange(0.0, 40.0, 0.25)
+    xyz = np.column_stack((s, np.zeros_like(s), np.full_like(s, 5.0)))
+    tilt = np.radians(np.where(s < 20.0, 5.0, 35.0))
+    normal = np.column_stack((np.sin(tilt), np.zeros_like(s), np.cos(tilt)))   # n = -d*
+    group = np.zeros(len(s), np.int64)
+    want = -normal
+
+    def dev(axis):
+        return np.degrees(np.arccos(np.clip(np.sum(axis * want, axis=1), -1, 1)))
+
+    free, _ = plan_axes(normal, xyz, group, 40.0, 1.5, 2.0)
+    held, _ = plan_axes(normal, xyz, group, 40.0, 1.5, 2.0, max_dev_deg=3.0)
+    assert dev(free).max() > 10.0
+    assert dev(held).max() <= 3.0 + 0.05, dev(held).max()
+    calm = np.column_stack((np.sin(np.radians(10.0 + 0.1 * s)), np.zeros_like(s),
+                            np.cos(np.radians(10.0 + 0.1 * s))))
+    a, _ = plan_axes(calm, xyz, group, 40.0, 1.5, 2.0)
+    b, _ = plan_axes(calm, xyz, group, 40.0, 1.5, 2.0, max_dev_deg=3.0)
+    assert np.array_equal(a, b)

@@ -194,8 +194,13 @@ def cone_qp(M, b: np.ndarray, tmax: float, fixed: np.ndarray, fixed_p: np.ndarra
     return np.stack((x[:m], x[m:]), axis=1), solves
 
 
+_DEV_ROUNDS = 6      # reweighting rounds of the deviation bound
+_DEV_GAIN = 8.0      # weight growth per round of a point beyond it
+
+
 def plan_axes(normal: np.ndarray, xyz_mm: np.ndarray, group: np.ndarray, max_tilt_deg: float,
-              smooth_mm: float, curve_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+              smooth_mm: float, curve_mm: float = 0.0,
+              max_dev_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Tool axis per point: d* clipped to the cone and smoothed along each run, inside the cone.
 
     The first banded solve smooths the clipped wanted tilt vectors, which gives every point
@@ -219,6 +224,19 @@ def plan_axes(normal: np.ndarray, xyz_mm: np.ndarray, group: np.ndarray, max_til
     target[keep_az] = p1[keep_az] * (tmax / r1[keep_az])[:, None]
     weight = np.where(clipped, 1e9, 1.0)
     p = smooth_along_runs(target, ds, group, smooth_mm, weight=weight, curve_mm=curve_mm)
+    if max_dev_deg > 0:
+        # where the smoothing strays further than max_dev_deg from the wanted axis (a direction
+        # that turns fast along the path: a 5-axis file's own tool vectors), those points weigh
+        # more and the runs are solved again: the axis follows the turn within the bound instead
+        # of cutting it over a smoothing length
+        cos_dev = np.cos(np.radians(max_dev_deg))
+        want = axis_from_tilt_vector(target)
+        for _ in range(_DEV_ROUNDS):
+            far = np.sum(axis_from_tilt_vector(p) * want, axis=1) < cos_dev
+            if not far.any():
+                break
+            weight = np.where(far, weight * _DEV_GAIN, weight)
+            p = smooth_along_runs(target, ds, group, smooth_mm, weight=weight, curve_mm=curve_mm)
     r = np.hypot(p[:, 0], p[:, 1])
     over = (r > tmax * (1 + 1e-9)) & ~clipped
     if over.any():

@@ -10,6 +10,11 @@ from ..errors import InputError
 METHODS = ("optimize", "clip", "seed")
 
 
+# a 5-axis or I J K file's tool directions are what its printer did: the smoothing may bend
+# them by this much at most (estimated normals are smoothed freely: their turns are estimates)
+FILE_DIRECTION_DEV_DEG = 3.0
+
+
 @dataclass(frozen=True)
 class OrientOptions:
     max_tilt_deg: float = 40.0
@@ -18,6 +23,9 @@ class OrientOptions:
     smooth_mm: float = 1.5              # axis smoothing length along the path (0 = none)
     curve_mm: float = 2.0               # axis turn-rate smoothing length (0 = none): evens out
                                         # the turn rate, which the wrist must accelerate through
+    max_dev_deg: float | None = None    # the smoothing keeps the axis this close to d* (0 = free;
+                                        # None: FILE_DIRECTION_DEV_DEG where the G-code gives the
+                                        # tool directions, free where they are estimated)
     method: str = "optimize"            # optimize | clip | seed
     place: str = "center"               # center | gcode | X,Y (mm)
     n_spins: int = 12                   # candidate spins of the sweep (evenly over 360 deg)
@@ -48,6 +56,8 @@ class OrientOptions:
         for name, flag in (("smooth_mm", "--smooth"), ("curve_mm", "--smooth-turn")):
             if not 0 <= getattr(self, name) < np.inf:
                 raise InputError(f"{flag} must be a number of mm >= 0, not {getattr(self, name)}")
+        if self.max_dev_deg is not None and not 0 <= self.max_dev_deg < 180:
+            raise InputError(f"--max-dev must be a number of deg >= 0, not {self.max_dev_deg}")
         if (self.n_spins < 1 or not 3 <= self.window <= 512
                 or not 0 <= self.overlap < self.window - 1):
             raise InputError("orientation sweep/window settings out of range")

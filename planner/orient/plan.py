@@ -89,7 +89,8 @@ def attempt(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.nd
         if tilt <= 0:
             axis = np.tile([0.0, 0.0, -1.0], (N, 1))
         else:
-            axis, _ = plan_axes(n, xyz_mm, group, tilt, smooth, curve)
+            axis, _ = plan_axes(n, xyz_mm, group, tilt, smooth, curve,
+                                max_dev_deg=(opts.max_dev_deg or 0.0) if method == "optimize" else 0.0)
         spin, branch, stations = plan_spins(kin, cell, opts, lim_choice, xyz_m, axis, group, ds,
                                             s_mm, fixed_spin=method == "clip",
                                             exclude=strategy.exclude)

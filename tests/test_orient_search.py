@@ -98,13 +98,40 @@ def test_repair_budget_grows_on_failure(cell, saddle_plan):
     q = s.plan.q.copy()
     bad = rows[30:90]
     q[bad] = np.nan
-    # two iterations cannot converge from an interpolated start: the first window fails and
-    # is tried again larger with 3x and 9x the iterations
-    qn, _, counts = _repair(cell, s, q, RepairBudget(max_iter=8))
+    # eight iterations cannot converge from an interpolated start on every point (stride 1: the
+    # knots' smaller NLP may): the first window fails and is tried again larger with 3x and 9x
+    # the iterations
+    qn, _, counts = _repair(cell, s, q, RepairBudget(max_iter=8, stride=1))
     assert counts.windows_failed >= 1 and counts.windows_fixed >= 1
     assert (slack_deg(qn, s.lim) >= 0).all()
-    _, _, none = _repair(cell, s, q, RepairBudget(max_iter=8, grow=0))
+    _, _, none = _repair(cell, s, q, RepairBudget(max_iter=8, grow=0, stride=1))
     assert none.points_left == bad.size            # without growing it would give up
+
+
+def test_repair_on_knots_matches_the_full_solve(cell, saddle_plan, monkeypatch):
+    """A long window is first solved on every 4th point with IK on the slerped orientation
+    between: pose-exact, inside every limit, no joint jumping between neighbours, and its
+    joints within a few degrees of the full solve's."""
+    s = saddle_plan
+    rows = _run_rows(s.group)
+    q = s.plan.q.copy()
+    hole = rows[20:80]
+    q[hole] = np.nan
+    from planner.orient import repair as repair_mod
+    densified = []
+    real = repair_mod.densify
+    monkeypatch.setattr(repair_mod, "densify", lambda *a: densified.append(1) or real(*a))
+    knots, _, c_knots = _repair(cell, s, q, RepairBudget(stride=4))
+    assert densified                                # the knot path ran
+    full, _, c_full = _repair(cell, s, q, RepairBudget(stride=1))
+    for qn in (knots, full):
+        assert (slack_deg(qn, s.lim) >= 0).all()
+        assert _pose_error_mm(cell, qn[hole], s.xyz_mm[hole]).max() < 1e-3
+    assert c_knots.windows_failed == 0 and c_knots.points_fixed == hole.size
+    steps = np.degrees(np.abs(np.diff(knots[rows], axis=0))).max(axis=0)
+    ref = np.degrees(np.abs(np.diff(full[rows], axis=0))).max(axis=0)
+    assert np.all(steps <= 2.5 * ref + 2.0), (steps, ref)
+    assert np.degrees(np.abs(knots[hole] - full[hole])).max() < 10.0
 
 
 def _ring_around_base(cell, radius_mm=1000.0, z_mm=300.0, step_mm=5.0):

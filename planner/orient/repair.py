@@ -14,6 +14,13 @@ Every point below the margin is tried, however far it is from feasible and wheth
 joints at all (NaN: warm start from the run's reachable neighbours, else from a spin sweep on the
 run's branch). A window that fails is tried again larger and with more iterations before its
 points are left to the next strategy of the search (planner.orient.search).
+
+A long window is first solved on knots: every 4th point (and both ends of every step over 1 mm),
+a little inside the limits; the points between take the TCP orientation slerped between their
+knots at their own position, by IK on the knots' branch (`densify`). That costs about a quarter
+of the full solve, and is kept only where every point passes the same checks as a full solve
+(pose exact, inside the cone and the limits) and no joint moves much faster between two points
+than its knots move it; otherwise the window is solved at every point.
 """
 from __future__ import annotations
 
@@ -134,6 +141,8 @@ class RepairBudget:
     overlap: int = 50
     pad: int = 10               # points added on both sides of a stretch of bad points
     max_iter: int = 300         # IPOPT iterations at the first try (hard windows need 100-200)
+    stride: int = 4             # first try of a long window: the NLP on every stride-th point,
+                                # the points between by IK on the slerped orientation (1 = off)
     grow: int = 2               # retries of a failed window, each longer (3x the iterations
                                 # where the budget ran out)
 
@@ -211,6 +220,60 @@ def warm_start(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis: np.ndarray,
     return q
 
 
+_KNOT_MIN = 24          # windows shorter than this are solved at every point
+_KNOT_STEP_MM = 1.0     # a step longer than this has knots at both ends
+_KNOT_SHARE = 0.6       # windows whose knots are more than this share of the points: full solve
+_KNOT_INSET_RAD = np.radians(1.0)   # knots solved this far inside the margins
+_STEP_GAIN = 2.5        # a densified joint step may be this many times its knot interval's mean
+_STEP_SLACK_RAD = np.radians(2.0)   # ... plus this (a joint reversing inside an interval moves more)
+
+
+def _knots(ds_mm: np.ndarray, stride: int) -> np.ndarray:
+    """Every stride-th point of a window, its ends, and both ends of every step longer than
+    _KNOT_STEP_MM (the orientation is slerped between knots: over a long step the joints need
+    not move evenly)."""
+    m = len(ds_mm)
+    long_ = np.flatnonzero(ds_mm > _KNOT_STEP_MM)
+    return np.unique(np.concatenate((np.arange(0, m, stride), [m - 1], long_, long_ - 1)))
+
+
+def densify(robot, tcp: np.ndarray, q_knot: np.ndarray, knots: np.ndarray, s_mm: np.ndarray,
+            p_base: np.ndarray) -> np.ndarray:
+    """Joints at every point of a window from the NLP's joints at its knots: the TCP orientation
+    slerped between the knots by arc length, the position the path point's (so the pose stays
+    exact), IK on the knots' branch, each joint the 2*pi turn nearest the joints' linear
+    interpolation. NaN where that branch has no solution."""
+    from .. import kinematics as kin
+    m = len(p_base)
+    Tk = kin.fk(robot, q_knot) @ tcp
+    quat = kin.matrix_to_quat(Tk[:, :3, :3])
+    j = np.clip(np.searchsorted(knots, np.arange(m), side="right") - 1, 0, len(knots) - 2)
+    s0, s1 = s_mm[knots[j]], s_mm[knots[j + 1]]
+    span = s1 - s0
+    f_idx = (np.arange(m) - knots[j]) / np.maximum(knots[j + 1] - knots[j], 1)
+    f = np.where(span > 1e-9, (s_mm - s0) / np.where(span > 1e-9, span, 1.0), f_idx)
+    f = np.clip(f, 0.0, 1.0)
+    a, b = quat[j], quat[j + 1]
+    d = np.einsum("ij,ij->i", a, b)
+    b = np.where(d[:, None] < 0, -b, b)
+    om = np.arccos(np.clip(np.abs(d), 0.0, 1.0))
+    so = np.sin(om)
+    small = so < 1e-9
+    wa = np.where(small, 1.0 - f, np.sin((1.0 - f) * om) / np.where(small, 1.0, so))
+    wb = np.where(small, f, np.sin(f * om) / np.where(small, 1.0, so))
+    qt = wa[:, None] * a + wb[:, None] * b
+    T = np.tile(np.eye(4), (m, 1, 1))
+    T[:, :3, :3] = kin.quat_to_matrix(qt / np.linalg.norm(qt, axis=1, keepdims=True))
+    T[:, :3, 3] = p_base
+    qa = kin.ik(robot, T @ np.linalg.inv(tcp))
+    br = kin.branch_of(robot, q_knot)[j]
+    q = qa[np.arange(m), br]
+    q_lin = (1.0 - f)[:, None] * q_knot[j] + f[:, None] * q_knot[j + 1]
+    q = q + 2.0 * np.pi * np.round((q_lin - q) / (2.0 * np.pi))
+    q[knots] = q_knot
+    return q
+
+
 def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
            group: np.ndarray, ds: np.ndarray, branch: np.ndarray, max_tilt_deg: float,
            budget: RepairBudget = RepairBudget(),
@@ -268,20 +331,58 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
         ds_w = ds[a:b].copy()
         ds_w[0] = 0.0
         tried[a:b] = True
-        counts.windows += 1
-        qn, ok, status = solver.solve(qa, p_base[a:b], z_base[a:b], ds_w, down, cos_t + 1e-12,
-                              lower, upper, pin_first, pin_last,
-                              max_iter=iters)
-        new_sl = slack_deg(qn, lim)
-        Tn = kin.fk(robot, qn) @ tail_tcp
-        pos_err = np.linalg.norm(Tn[:, :3, 3] - p_base[a:b], axis=1).max()
-        tilt_ok = np.all(Tn[:, :3, 2] @ down >= cos_t - 1e-9)
-        # accept a pose-exact result inside the tilt cone where no margin got worse than before
-        if ok and pos_err < 1e-6 and tilt_ok and np.all(new_sl >= np.minimum(sl[a:b], 0.0)):
+
+        def accept(qn: np.ndarray, knots: np.ndarray | None = None) -> bool:
+            """A pose-exact result inside the tilt cone where no margin got worse than before
+            (and, densified from knots, no joint moving much faster between two points than
+            the knots move it per point on average: IK between knots can swing the wrist)."""
+            if not np.isfinite(qn).all():
+                return False
+            if knots is not None:
+                per_point = np.abs(np.diff(qn[knots], axis=0)) / np.diff(knots)[:, None]
+                seg = np.clip(np.searchsorted(knots, np.arange(1, len(qn)), side="right") - 1,
+                              0, len(knots) - 2)
+                if np.any(np.abs(np.diff(qn, axis=0)) > _STEP_GAIN * per_point[seg] + _STEP_SLACK_RAD):
+                    return False
+            new_sl = slack_deg(qn, lim)
+            Tn = kin.fk(robot, qn) @ tail_tcp
+            pos_err = np.linalg.norm(Tn[:, :3, 3] - p_base[a:b], axis=1).max()
+            tilt_ok = np.all(Tn[:, :3, 2] @ down >= cos_t - 1e-9)
+            if not (pos_err < 1e-6 and tilt_ok and np.all(new_sl >= np.minimum(sl[a:b], 0.0))):
+                return False
             q[a:b] = qn
             sl[a:b] = new_sl
             repaired[a:b] = True
             counts.windows_fixed += 1
+            return True
+
+        m = b - a
+        kn = _knots(ds_w, budget.stride) if budget.stride > 1 and level == 0 else None
+        if kn is not None and m >= _KNOT_MIN and kn.size <= _KNOT_SHARE * m:
+            # the motion is smooth over a few points: the NLP on the knots and IK between them
+            # costs a stride-th of the full solve; the full solve only where that fails
+            s_w = np.cumsum(ds_w)
+            ds_k = np.concatenate(([0.0], np.diff(s_w[kn])))
+            counts.windows += 1
+            # the knots a little inside the limits: between two knots on a bound the joints
+            # bow past it by up to a few tenths of a degree
+            lo_k, hi_k = lower + _KNOT_INSET_RAD, upper - _KNOT_INSET_RAD
+            q_in = np.clip(qa[kn], lo_k, hi_k)
+            if pin_first:
+                q_in[0] = qa[0]
+            if pin_last:
+                q_in[-1] = qa[m - 1]
+            qk, ok, status = solver.solve(q_in, p_base[a:b][kn], z_base[a:b][kn], ds_k, down,
+                                          cos_t + 1e-12, np.minimum(lo_k, hi_k), hi_k,
+                                          pin_first, pin_last, max_iter=iters)
+            if ok and accept(densify(robot, tail_tcp, qk, kn, s_w, p_base[a:b]), kn):
+                continue
+            counts.windows_failed += 1
+        counts.windows += 1
+        qn, ok, status = solver.solve(qa, p_base[a:b], z_base[a:b], ds_w, down, cos_t + 1e-12,
+                              lower, upper, pin_first, pin_last,
+                              max_iter=iters)
+        if ok and accept(qn):
             continue
         counts.windows_failed += 1
         if level < budget.grow:

@@ -253,6 +253,20 @@ def matrix_to_quat(R) -> np.ndarray:
     return out.reshape(shape + (4,))
 
 
+def slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Unit quaternions (rows, w x y z) from q0 to q1 at fraction f, along the shorter arc: how
+    a controller interpolates the orientation of a linear move."""
+    d = np.einsum("ij,ij->i", q0, q1)
+    q1 = np.where(d[:, None] < 0, -q1, q1)
+    om = np.arccos(np.clip(np.abs(d), 0.0, 1.0))
+    so = np.sin(om)
+    small = so < 1e-6
+    a = np.where(small, 1.0 - f, np.sin((1.0 - f) * om) / np.where(small, 1.0, so))
+    b = np.where(small, f, np.sin(f * om) / np.where(small, 1.0, so))
+    q = a[:, None] * q0 + b[:, None] * q1
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
 def pose_matrix(position_m, quat_wxyz) -> np.ndarray:
     """(..., 3) positions and (..., 4) quaternions -> (..., 4, 4) poses."""
     p = np.asarray(position_m, dtype=float)

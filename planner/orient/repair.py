@@ -253,17 +253,8 @@ def densify(robot, tcp: np.ndarray, q_knot: np.ndarray, knots: np.ndarray, s_mm:
     f_idx = (np.arange(m) - knots[j]) / np.maximum(knots[j + 1] - knots[j], 1)
     f = np.where(span > 1e-9, (s_mm - s0) / np.where(span > 1e-9, span, 1.0), f_idx)
     f = np.clip(f, 0.0, 1.0)
-    a, b = quat[j], quat[j + 1]
-    d = np.einsum("ij,ij->i", a, b)
-    b = np.where(d[:, None] < 0, -b, b)
-    om = np.arccos(np.clip(np.abs(d), 0.0, 1.0))
-    so = np.sin(om)
-    small = so < 1e-9
-    wa = np.where(small, 1.0 - f, np.sin((1.0 - f) * om) / np.where(small, 1.0, so))
-    wb = np.where(small, f, np.sin(f * om) / np.where(small, 1.0, so))
-    qt = wa[:, None] * a + wb[:, None] * b
     T = np.tile(np.eye(4), (m, 1, 1))
-    T[:, :3, :3] = kin.quat_to_matrix(qt / np.linalg.norm(qt, axis=1, keepdims=True))
+    T[:, :3, :3] = kin.quat_to_matrix(kin.slerp(quat[j], quat[j + 1], f))
     T[:, :3, 3] = p_base
     qa = kin.ik(robot, T @ np.linalg.inv(tcp))
     br = kin.branch_of(robot, q_knot)[j]

@@ -80,6 +80,8 @@ from typing import Callable
 import numpy as np
 
 from .errors import InfeasiblePlan, InputError
+# the controller's orientation interpolation, one for the travel legs, the reduction and the repair
+from .kinematics import slerp
 from .progress import Progress
 from .trajectory import Trajectory
 
@@ -1216,21 +1218,6 @@ def _chain_joints(traj: Trajectory, e_rows: np.ndarray, b_rows: np.ndarray, chai
     f = np.asarray(traj.feed_m_s, float)[b_rows]
     f = np.where(np.isfinite(f) & (f > 0), np.minimum(f, spec.chain_speed_m_s), spec.chain_speed_m_s)
     return chain, np.where(chain, f, 0.0)
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Unit quaternions from q0 to q1 (rows) at fraction f, along the shorter arc: how the
-    controller interpolates the orientation of a linear move (the travel legs here, the merge test
-    of planner/reduce.py)."""
-    d = np.einsum("ij,ij->i", q0, q1)
-    q1 = np.where(d[:, None] < 0, -q1, q1)
-    om = np.arccos(np.clip(np.abs(d), 0.0, 1.0))
-    so = np.sin(om)
-    small = so < 1e-6
-    a = np.where(small, 1.0 - f, np.sin((1.0 - f) * om) / np.where(small, 1.0, so))
-    b = np.where(small, f, np.sin(f * om) / np.where(small, 1.0, so))
-    q = a[:, None] * q0 + b[:, None] * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
 def _travel_paths(traj: Trajectory, e_rows: np.ndarray, b_rows: np.ndarray, z_tr: np.ndarray,

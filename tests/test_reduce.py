@@ -220,9 +220,9 @@ def test_move_rate_statistics():
 
 
 def test_slerp_is_the_public_interpolation_both_stages_use():
-    from planner import reduce as red, timing
+    from planner import kinematics, reduce as red, timing
     from planner.kinematics import quat_to_matrix
-    assert red.slerp is timing.slerp
+    assert red.slerp is timing.slerp is kinematics.slerp
     ident = np.array([[1.0, 0, 0, 0]])
     quarter = np.array([[np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]])      # 90 deg about z
     for q1 in (quarter, -quarter):                  # -q is the same rotation: the short arc

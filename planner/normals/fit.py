@@ -49,6 +49,43 @@ def _terms(u, v, p, phi):
         phi[6], phi[7], phi[8], phi[9] = u * u * u, u * u * v, u * v * v, v * v * v
 
 
+@njit(cache=True, nogil=True)
+def _neighbour(cloud, j, qx, qy, qz, dist, radius, sharp, p, phi):
+    """Weight, offsets (in radii) and height difference of neighbour j; its terms into phi."""
+    d = dist / radius
+    w = 1.0 - d * d
+    w = (w * w if sharp else w) + 1e-3
+    u = (cloud[j, 0] - qx) / radius
+    v = (cloud[j, 1] - qy) / radius
+    _terms(u, v, p, phi)
+    return w, u, v, cloud[j, 2] - qz
+
+
+@njit(cache=True, nogil=True)
+def _cholesky_solve(m, rhs, p):
+    """Solve m x = rhs for symmetric positive definite m (lower triangle used), x into rhs."""
+    for t in range(p):
+        s_ = m[t, t]
+        for r in range(t):
+            s_ -= m[t, r] * m[t, r]
+        m[t, t] = np.sqrt(max(s_, 1e-300))
+        for r in range(t + 1, p):
+            s2 = m[r, t]
+            for c in range(t):
+                s2 -= m[r, c] * m[t, c]
+            m[r, t] = s2 / m[t, t]
+    for t in range(p):                      # forward: L y = rhs
+        s_ = rhs[t]
+        for c in range(t):
+            s_ -= m[t, c] * rhs[c]
+        rhs[t] = s_ / m[t, t]
+    for t in range(p - 1, -1, -1):          # back: L^T x = y
+        s_ = rhs[t]
+        for c in range(t + 1, p):
+            s_ -= m[c, t] * rhs[c]
+        rhs[t] = s_ / m[t, t]
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _solve_points(cloud, query, idx, dist, radius, p, per_term, sharp, want_rms, normal, rms, count, offset,
                   spread, coef):
@@ -71,13 +108,7 @@ def _solve_points(cloud, query, idx, dist, radius, p, per_term, sharp, want_rms,
             j = idx[a, b]
             if j >= n_cloud:         # past the radius: the tree pads with n
                 continue
-            d = dist[a, b] / radius
-            w = 1.0 - d * d
-            w = (w * w if sharp else w) + 1e-3
-            u = (cloud[j, 0] - qx) / radius
-            v = (cloud[j, 1] - qy) / radius
-            dz = cloud[j, 2] - qz
-            _terms(u, v, p, phi)
+            w, u, v, dz = _neighbour(cloud, j, qx, qy, qz, dist[a, b], radius, sharp, p, phi)
             for t in range(p):
                 wt = w * phi[t]
                 rhs[t] += wt * dz
@@ -106,27 +137,7 @@ def _solve_points(cloud, query, idx, dist, radius, p, per_term, sharp, want_rms,
             m[t, t] += sw * (0.0 if t == 0 else (1e-6 if t < 3 else hi))
         if m[0, 0] <= 0.0:
             m[0, 0] = 1e-12
-        # Cholesky of the lower triangle, in place
-        for t in range(p):
-            s_ = m[t, t]
-            for r in range(t):
-                s_ -= m[t, r] * m[t, r]
-            m[t, t] = np.sqrt(max(s_, 1e-300))
-            for r in range(t + 1, p):
-                s2 = m[r, t]
-                for c in range(t):
-                    s2 -= m[r, c] * m[t, c]
-                m[r, t] = s2 / m[t, t]
-        for t in range(p):                      # forward: L y = rhs
-            s_ = rhs[t]
-            for c in range(t):
-                s_ -= m[t, c] * rhs[c]
-            rhs[t] = s_ / m[t, t]
-        for t in range(p - 1, -1, -1):          # back: L^T beta = y
-            s_ = rhs[t]
-            for c in range(t + 1, p):
-                s_ -= m[c, t] * rhs[c]
-            rhs[t] = s_ / m[t, t]
+        _cholesky_solve(m, rhs, p)
         for t in range(p):
             coef[a, t] = rhs[t]
         gx, gy = rhs[1] / radius, rhs[2] / radius
@@ -139,13 +150,7 @@ def _solve_points(cloud, query, idx, dist, radius, p, per_term, sharp, want_rms,
                 j = idx[a, b]
                 if j >= n_cloud:
                     continue
-                d = dist[a, b] / radius
-                w = 1.0 - d * d
-                w = (w * w if sharp else w) + 1e-3
-                u = (cloud[j, 0] - qx) / radius
-                v = (cloud[j, 1] - qy) / radius
-                res = cloud[j, 2] - qz
-                _terms(u, v, p, phi)
+                w, u, v, res = _neighbour(cloud, j, qx, qy, qz, dist[a, b], radius, sharp, p, phi)
                 for t in range(p):
                     res -= rhs[t] * phi[t]
                 acc += w * res * res

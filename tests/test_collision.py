@@ -3,6 +3,7 @@ on a dome whose rim meets the bed, and a part nothing can clear (exit 3, reason 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import subprocess
 import sys
 from pathlib import Path
@@ -295,3 +296,55 @@ def test_forearm_against_the_tool_matches_dense_samples():
     assert np.abs(got.distance_m[tool_rows] - want[tool_rows]).max() < 1e-6
     assert np.all(got.distance_m <= want + 1e-9)
     assert " vs " in got.describe(int(np.flatnonzero(tool_rows)[0]))
+
+
+def _stacked_walls(pitch_mm=0.25, lines=12, e_per_mm=0.033):
+    """Two walls of straight lines stacked pitch_mm apart, the second on a pedestal 10 mm up,
+    labelled as two layers (as a file whose layers are read from Z reads a curved shell): the
+    layer labels' medians are 10 mm apart, the beads pitch_mm."""
+    from orient_parts import build
+    runs, normals, layer_of = [], [], []
+    x = np.arange(-10.0, 10.0 + 1e-9, 1.0)
+    for wall, (y0, z0) in enumerate(((-5.0, 0.0), (5.0, 10.0))):
+        for k in range(lines):
+            xs = x if k % 2 == 0 else x[::-1]
+            runs.append(np.stack([xs + 100.0, np.full_like(xs, y0 + 100.0),
+                                  np.full_like(xs, z0 + pitch_mm * (k + 1))], axis=1))
+            normals.append(np.tile([0.0, 0.0, 1.0], (len(xs), 1)))
+            layer_of.append(wall)
+    tp, nr = build(runs, normals, layer_of)
+    tp = replace(tp, e_mm=tp.e_mm * (e_per_mm / 0.033))
+    traj, _ = plan_orientation(tp, nr, load_cell(), OrientOptions(max_tilt_deg=40))
+    return traj
+
+
+def test_bead_height_is_measured_on_the_part_not_read_from_layer_labels():
+    """S4_Slicer's file reads as 2 layers 15 mm apart: the bead height must come from the beads
+    beneath (here 0.25 mm), and every ball stays under the tip that laid it."""
+    from planner.collision.part import layer_height_mm
+    traj = _stacked_walls(pitch_mm=0.25)
+    assert layer_height_mm(traj) == pytest.approx(1.0)     # what the labels give (clipped)
+    beads = bead_samples(traj)
+    assert beads.height_mm == pytest.approx(0.25, abs=0.01)
+    tip_z = traj.xyz_m[beads.row, 2]
+    assert np.all(beads.xyz_m[:, 2] + beads.radius_m <= tip_z + 1e-9)
+    # a 0.32 x 0.25 mm bead: one ball of (w + h) / 4 = 0.14 mm (the labels' 1 mm gave 0.5 mm)
+    assert beads.radius_m.max() == pytest.approx((0.033 * FILAMENT / 0.25 + 0.25) / 4e3, rel=0.02)
+
+
+def test_strings_are_threads_and_ooze_is_no_obstacle():
+    """Less filament than fills an h x h square is a round thread of that area under the tip;
+    a tenth of that (a turntable sweep laying 0.01 mm over 20 mm) is no obstacle at all."""
+    h = 0.25
+    full = _stacked_walls(pitch_mm=h, lines=4, e_per_mm=0.45 * h / FILAMENT)
+    thread = _stacked_walls(pitch_mm=h, lines=4, e_per_mm=0.5 * h * h / FILAMENT)
+    ooze = _stacked_walls(pitch_mm=h, lines=4, e_per_mm=0.05 * h * h / FILAMENT)
+    bf, bt, bo = (bead_samples(t, height_mm=h) for t in (full, thread, ooze))
+    assert bf.radius_m.max() == pytest.approx((0.45 + h) / 4 * 1e-3)   # a bead 0.45 x 0.25
+    r = np.sqrt(0.5 * h * h / np.pi) * 1e-3
+    assert np.allclose(bt.radius_m, r, rtol=1e-3)
+    assert np.allclose(bt.xyz_m[:, 2] + bt.radius_m, thread.xyz_m[bt.row, 2], atol=1e-9)
+    assert len(bo) == 0 and len(bf) > 0
+
+
+FILAMENT = np.pi * 0.875 ** 2

@@ -21,12 +21,12 @@ sys.path.insert(0, str(ROOT))
 
 from planner import dwell  # noqa: E402
 from planner.cell import load_cell, tool_rotations  # noqa: E402
-from planner.collision import CollisionOptions, tool_shapes  # noqa: E402
+from planner.collision import CollisionOptions, clearance, tool_shapes  # noqa: E402
 from planner.collision.part import layer_height_mm  # noqa: E402
 from planner.collision.shapes import lowest_offset, signed_distance  # noqa: E402
 from planner.collision.stage import printing_rows  # noqa: E402
 from planner.gcode import read_gcode  # noqa: E402
-from planner.kinematics import quat_to_matrix  # noqa: E402
+from planner.kinematics import matrix_to_quat, quat_to_matrix  # noqa: E402
 from planner.machine import load_machine  # noqa: E402
 from planner.orient import plan_orientation  # noqa: E402
 from planner.pipeline import PlanOptions, _collision_stage, plan_normals  # noqa: E402
@@ -85,6 +85,21 @@ def main() -> int:
     print("what:", Counter(u["what"].split(",")[0] for u in rep.unresolved).most_common(6))
     print("layers:", Counter(int(out.layer[i]) for i in bad).most_common(8))
     print("printing rows among them:", int(printing[bad].sum()), "of", bad.size)
+    # every unresolved row: in contact or only inside the margin, and with the file's own tool
+    # direction (-n, no tilt cap, the best of 8 spins about it) instead of the plan's
+    dist = np.array([u["clearance_mm"] for u in rep.unresolved])
+    spins = np.radians(np.arange(0, 360, 45.0))
+    Rf = tool_rotations(-out.normal[bad], spins).reshape(-1, 3, 3)
+    rep_rows = np.repeat(bad, len(spins))
+    cf = clearance(np.repeat(out.xyz_m[bad], len(spins), 0), matrix_to_quat(Rf), up_to[rep_rows],
+                   printing[rep_rows], shapes, grid, opts.collision.cap * 1e-3)
+    best_file = cf.distance_m.reshape(len(bad), len(spins)).max(axis=1) * 1e3
+    lim = a.clearance
+    print(f"unresolved {bad.size}: plan clearance < 0 mm: {int((dist < 0).sum())}, 0..{lim:g} mm:"
+          f" {int(((dist >= 0) & (dist < lim)).sum())}; with the file's own axis: < 0 mm: "
+          f"{int((best_file < 0).sum())}, 0..{lim:g} mm: "
+          f"{int(((best_file >= 0) & (best_file < lim)).sum())}, clears: "
+          f"{int((best_file >= lim).sum())}")
     step = np.zeros(len(full))
     step[1:] = np.linalg.norm(np.diff(full.xyz_m, axis=0), axis=1) * 1e3
     s_full = np.cumsum(step)

@@ -154,15 +154,36 @@ def test_clearance_matches_brute_force_on_random_poses(dome):
 def test_dome_meeting_the_bed_plans_without_touching_it(dome):
     cell, traj = dome
     opts = PlanOptions(collision=CollisionOptions(enabled=True, clearance_mm=0.0))
+    _plans_clear(cell, traj, opts, 0.0)
+
+
+def test_dome_meeting_the_bed_keeps_1_mm_by_per_row_orientations():
+    """The issue's dome (80 mm, R 50, 40 deg cone): its rim rows clear 1 mm only at tilts of
+    28-40 deg, each row at its own axis (experiments/dome_rim.py); the plan finds such a
+    sequence, within the cone, on the runs' IK branches, no joint stepping more than 30 deg."""
+    cell = load_cell()
+    tp, nr = cp.dome_on_bed(layers=1)
+    traj, _ = plan_orientation(tp, nr, cell, OrientOptions(max_tilt_deg=40))
+    opts = PlanOptions(orient=OrientOptions(max_tilt_deg=40),
+                       collision=CollisionOptions(enabled=True, clearance_mm=1.0))
+    out = _plans_clear(cell, traj, opts, 1.0)
+    same = (out.run[1:] == out.run[:-1]) & (out.run[1:] >= 0)
+    assert np.degrees(np.abs(np.diff(out.q_rad, axis=0)))[same].max() <= 30.0 + 1e-6
+    assert np.array_equal(out.branch, traj.branch)
+
+
+def _plans_clear(cell, traj, opts, limit_mm):
+    """The stage's plan of traj has no row under limit_mm (measured anew on the plan's poses)."""
     out, rep, _ = _collision_stage(traj, cell, opts)
     assert rep.under_before_mm["min"] < -1.0          # the plain plan drives into the bed
     assert rep.unresolved_count == 0 and rep.points_moved > 0
     shapes = tool_shapes(cell, opts.collision)
     beads = bead_samples(out)
     c = clearance(out.xyz_m, out.quat_wxyz, np.arange(len(out)), printing_rows(out), shapes,
-                  build_grid(beads), 1e-3)
-    assert c.distance_m.min() >= -1e-9
+                  build_grid(beads), limit_mm * 1e-3 + 1e-3)
+    assert c.distance_m.min() >= limit_mm * 1e-3 - 1e-9
     assert np.all(out.tilt_deg <= 40 + 1e-6)
+    return out
 
 
 def test_nothing_clears_exit_3_with_reason_collision(tmp_path):

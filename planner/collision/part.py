@@ -19,6 +19,7 @@ from ..trajectory import Trajectory
 
 FILAMENT_AREA_MM2 = np.pi * 0.875 ** 2     # 1.75 mm filament
 STRING_FRACTION = 0.1    # beads with less filament than this x h^2 per mm are not modelled
+FIRST_LAYER_MAX_MM = 0.6  # a point this close to the bed with nothing beneath lies on it
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,7 @@ def bead_heights_mm(tip_mm: np.ndarray, normal: np.ndarray, row: np.ndarray, run
     h = np.where(beneath, axial, np.inf).min(axis=1)
     # nothing printed beneath a point near the bed: the bed is what it lies on
     z = tip_mm[q, 2]
-    on_bed = ~np.isfinite(h) & (z > 0.02) & (z <= reach_mm)
+    on_bed = ~np.isfinite(h) & (z > 0.02) & (z <= FIRST_LAYER_MAX_MM)
     h[on_bed] = z[on_bed]
     ok = np.isfinite(h)
     h = np.clip(h[ok], 0.05, 1.0)

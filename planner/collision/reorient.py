@@ -1,0 +1,160 @@
+"""Per-row tool orientations where no single change clears a stretch of the path: the avoidance's
+last step (stage.py). Each row of a stretch may take its own axis (a tilt from vertical at an
+azimuth from the local uphill, every spin) or keep its pose; the sequence chosen is the one of
+least deviation from the ideal axis and least turning between neighbours, with every changed row
+clear of the limit, on the run's IK branch within the joint margins and the tilt cone, and no
+step between neighbours turning more than `turn_deg_per_mm` of path (dynamic programming over
+the stretch, the stretch's ends kept unchanged unless a run ends there).
+
+On the dome whose rim meets the bed this is what is needed: the rim rows clear only at tilts of
+28-40 deg with an axis each row picks for itself (experiments/dome_rim.py), which one change faded
+over 8 mm cannot give.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..kinematics import branch_of, matrix_to_quat
+
+
+@dataclass(frozen=True)
+class ReorientOptions:
+    tilts_deg: tuple = (15, 20, 25, 27.5, 30, 32.5, 35, 37.5, 40)
+    azimuths_deg: tuple = tuple(range(0, 360, 10))
+    spins_deg: tuple = tuple(range(0, 360, 30))
+    turn_deg_per_mm: float = 15.0       # largest turn between neighbouring rows per mm of path
+    turn_free_deg: float = 5.0          # plus this much whatever the distance
+    fine_tilts_deg: tuple = tuple(range(25, 41))           # rows the grid above does not clear
+    fine_azimuths_deg: tuple = tuple(range(0, 360, 5))     # (and fine_reach rows each side)
+    fine_spins_deg: tuple = tuple(range(0, 360, 30))
+    fine_reach: int = 2
+    max_states: int = 800
+    joint_step_deg: float = 30.0        # largest joint step between neighbours
+
+
+def _candidates(normal: np.ndarray, max_tilt_deg: float, tilts_deg, azimuths_deg,
+                spins_deg) -> np.ndarray:
+    """(K, M, 3, 3) orientations per row: axes at each tilt and azimuth from the row's uphill
+    direction (the horizontal part of -n), each at every spin."""
+    from ..cell import tool_rotations       # the cell module loads this package's shapes
+    K = len(normal)
+    u = -normal * [1.0, 1.0, 0.0]
+    flat = np.linalg.norm(u, axis=1) < 1e-6
+    u[flat] = [1.0, 0.0, 0.0]
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross([0.0, 0.0, 1.0], u)
+    tilt = np.radians([t for t in tilts_deg if t <= max_tilt_deg + 1e-9])
+    az = np.radians(azimuths_deg)
+    T, A = np.meshgrid(tilt, az, indexing="ij")
+    T, A = T.ravel(), A.ravel()
+    axes = (np.sin(T)[None, :, None] * (np.cos(A)[None, :, None] * u[:, None, :]
+                                          + np.sin(A)[None, :, None] * v[:, None, :])
+            + np.stack([np.zeros_like(T), np.zeros_like(T), -np.cos(T)], -1)[None])
+    Rs = tool_rotations(axes.reshape(-1, 3), np.radians(spins_deg))
+    return Rs.reshape(K, len(T) * len(spins_deg), 3, 3)
+
+
+def _turn_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    """(Ma, Mb) rotation angle between every orientation of Ra (Ma, 3, 3) and of Rb."""
+    tr = Ra.reshape(len(Ra), 9) @ Rb.reshape(len(Rb), 9).T
+    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def _clear_states(rows, Rc, keep, traj, q, d, limit_m, ik, joint_ok, cell, measure):
+    """Of candidate orientations Rc (K, M, 3, 3) per row (state 0 the row's own pose where
+    `keep`), the ones on the run's branch within the margins that clear the limit: per row
+    (R, quat, q, clearance) of those, and the poses measured."""
+    K, M = Rc.shape[:2]
+    flatR = Rc.reshape(-1, 3, 3)
+    quat = matrix_to_quat(flatR)
+    rr = np.repeat(rows, M)
+    own = np.zeros((K, M), bool)
+    own[:, 0] = keep
+    own = own.ravel()
+    qn = np.full((K * M, q.shape[1]), np.nan)
+    qn[own] = q[rr[own]]
+    qn[~own] = ik(traj.xyz_m[rr[~own]], quat[~own], q[rr[~own]])
+    ok = np.isfinite(qn).all(axis=1)
+    ok[ok & ~own] &= joint_ok(qn[ok & ~own])
+    idx = np.flatnonzero(ok & ~own)
+    ok[idx] &= branch_of(cell.robot, qn[idx]) == traj.branch[rr[idx]]
+    c = np.full(K * M, -np.inf)
+    c[own] = d[rr[own]]
+    idx = np.flatnonzero(ok & ~own)
+    if idx.size:
+        c[idx] = measure(rr[idx], traj.xyz_m[rr[idx]], quat[idx]).distance_m
+    good = (ok & (c >= limit_m - 1e-12)).reshape(K, M)
+    out = []
+    for k in range(K):
+        j = k * M + np.flatnonzero(good[k])
+        out.append((flatR[j], quat[j], qn[j], c[j], own[j]))
+    return out, int(idx.size)
+
+
+def reorient_stretch(rows: np.ndarray, core: np.ndarray, free_ends: tuple[bool, bool],
+                     traj, R: np.ndarray, q: np.ndarray, d: np.ndarray, ideal: np.ndarray,
+                     s_mm: np.ndarray, limit_m: float, max_tilt_deg: float, ik, joint_ok, cell,
+                     measure, o: ReorientOptions = ReorientOptions()):
+    """One stretch (rows of one run, consecutive; `core` the rows under the limit and between
+    them): returns (R (K, 3, 3), quat (K, 4), q (K, 6), d (K,), changed (K,)) for the rows, or None
+    where no sequence clears, and the number of poses measured."""
+    K = len(rows)
+    cand = _candidates(traj.normal[rows], max_tilt_deg, o.tilts_deg, o.azimuths_deg,
+                       o.spins_deg)
+    Rc = np.concatenate([R[rows][:, None], cand], axis=1)          # state 0: keep the pose
+    states, tried = _clear_states(rows, Rc, np.ones(K, bool), traj, q, d, limit_m, ik, joint_ok,
+                                  cell, measure)
+    # rows the grid does not clear: a finer grid near the cone's edge, where the rim clears
+    lost = np.flatnonzero([len(st[0]) == 0 for st in states])
+    # and their neighbours, so the sequence has states to pass through
+    if lost.size:
+        lost = np.flatnonzero(np.abs(np.arange(K)[:, None] - lost[None, :]).min(axis=1)
+                              <= o.fine_reach)
+        fine = _candidates(traj.normal[rows[lost]], max_tilt_deg, o.fine_tilts_deg,
+                           o.fine_azimuths_deg, o.fine_spins_deg)
+        more, n = _clear_states(rows[lost], fine, np.zeros(lost.size, bool), traj, q, d, limit_m,
+                                ik, joint_ok, cell, measure)
+        tried += n
+        for k, st in zip(lost, more):
+            states[k] = tuple(np.concatenate([x, y]) for x, y in zip(states[k], st))
+    # the stretch's ends keep their pose unless a run ends there
+    for k, free in ((0, free_ends[0]), (K - 1, free_ends[1])):
+        if not free and not core[k]:
+            own = states[k][4]
+            states[k] = tuple(x[own] for x in states[k])
+    if any(len(st[0]) == 0 for st in states):
+        return None, tried
+    dev = [np.degrees(np.arccos(np.clip(st[0][:, :, 2] @ ideal[r], -1.0, 1.0)))
+           for st, r in zip(states, rows)]
+    # the sequence's pairwise tables stay small: per row the states nearest the ideal axis and
+    # those of most clearance, max_states in all
+    for k in range(K):
+        if len(dev[k]) > o.max_states:
+            h = o.max_states // 2
+            keep = np.union1d(np.argsort(dev[k], kind="stable")[:h],
+                              np.argsort(-states[k][3], kind="stable")[:h])
+            states[k] = tuple(x[keep] for x in states[k])
+            dev[k] = dev[k][keep]
+    cost = dev[0]
+    back = []
+    for k in range(1, K):
+        a, b = states[k - 1], states[k]
+        turn = _turn_deg(a[0], b[0])
+        step = max(s_mm[rows[k]] - s_mm[rows[k - 1]], 0.0)
+        reach = o.turn_free_deg + o.turn_deg_per_mm * step
+        jump = np.degrees(np.abs(a[2][:, None, :] - b[2][None, :, :]).max(axis=2))
+        allowed = (turn <= reach) & (jump <= o.joint_step_deg)
+        total = cost[:, None] + np.where(allowed, turn * turn, np.inf)
+        arg = np.argmin(total, axis=0)
+        back.append(arg)
+        cost = total[arg, np.arange(len(b[0]))] + dev[k]
+        if not np.isfinite(cost).any():
+            return None, tried
+    pick = np.zeros(K, np.int64)
+    pick[-1] = int(np.argmin(cost))
+    for k in range(K - 1, 0, -1):
+        pick[k - 1] = back[k - 1][pick[k]]
+    out = [np.stack([st[f][j] for st, j in zip(states, pick)]) for f in range(5)]
+    return (out[0], out[1], out[2], out[3], ~out[4]), tried

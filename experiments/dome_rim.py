@@ -1,10 +1,11 @@
-"""Is the rim of the dome that meets the bed printable with 1 mm clearance? For every row the
+"""Is the rim of the dome that meets the bed printable with 1 mm clearance (or the slope beside a
+wall, --part wall)? For every row the
 collision stage leaves unresolved, every tool orientation within the tilt cone is tried (a dense
 grid of axes: tilt 0..max in 1 deg steps, azimuth every 5 deg, spin every 15 deg; robot reach
 ignored, so this bounds what any planner could do) and the best clearance is kept, with what is
 nearest in that best pose.
 
-usage: python experiments/dome_rim.py [--max-tilt 40] [--clearance 1] [--layers 1]
+usage: python experiments/dome_rim.py [--max-tilt 40] [--clearance 1] [--layers 1] [--part wall]
 """
 from __future__ import annotations
 
@@ -58,9 +59,12 @@ def main() -> int:
     ap.add_argument("--clearance", type=float, default=1.0)
     ap.add_argument("--layers", type=int, default=1)
     ap.add_argument("--rows", type=int, default=20, help="unresolved rows to search (spread)")
+    ap.add_argument("--part", choices=("dome", "wall"), default="dome",
+                    help="the dome meeting the bed, or the wall beside a 35 deg slope")
     a = ap.parse_args()
     cell = load_cell()
-    tp, nr = cp.dome_on_bed(layers=a.layers)
+    tp, nr = (cp.dome_on_bed(layers=a.layers) if a.part == "dome"
+              else cp.wall_beside_slope(height=20.0, layers=a.layers))
     oo = OrientOptions(max_tilt_deg=a.max_tilt)
     traj, _ = plan_orientation(tp, nr, cell, oo)
     copts = CollisionOptions(clearance_mm=a.clearance)

@@ -369,3 +369,23 @@ def test_strings_are_threads_and_ooze_is_no_obstacle():
 
 
 FILAMENT = np.pi * 0.875 ** 2
+
+
+def test_a_prime_on_the_way_down_before_the_first_layer_is_no_bead_in_the_air(tmp_path):
+    """The MK4S start code primes 7 mm of filament while it moves from Z 15 down to the bed:
+    that material lands on the bed, so nothing of it is modelled above the first layer's height
+    (a 45 deg bead in the air met the nozzle of the first layer's first point)."""
+    gcode = tmp_path / "prime.gcode"
+    lines = ["G21", "G90", "M83", "G0 X90 Y100 Z15 F3000", "G0 E7 X105 Z0.2 F500",
+             "G0 X140 Z0.2 E5 F1000", ";LAYER_CHANGE", ";Z:0.2", "G1 Z0.2 F600"]
+    lines += [f"G1 X{110 + k} Y{100 + (k % 2) * 0.4} E0.03 F1200" for k in range(20)]
+    gcode.write_text("\n".join(lines) + "\n")
+    from planner.gcode import read_gcode
+    from planner.pipeline import plan_normals
+    tp = read_gcode(gcode)
+    traj, _ = plan_orientation(tp, plan_normals(tp, PlanOptions().normals), load_cell(),
+                               OrientOptions(max_tilt_deg=40))
+    beads = bead_samples(traj)
+    assert len(beads) > 20
+    assert (beads.xyz_m[:, 2] + beads.radius_m).max() <= 0.6e-3 + 1e-9
+    assert (beads.layer < 0).any()                  # the purge line on the bed stays

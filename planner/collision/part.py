@@ -150,6 +150,9 @@ def bead_samples(traj: Trajectory, spacing_mm: float = 1.0, height_mm: float | N
     # a tenth of that or less (0.03 mm of filament over 20 mm) is ooze the hot nozzle wipes
     # aside, no obstacle: left out
     solid = area >= STRING_FRACTION * h_s * h_s
+    # the start code's prime, extruding on the way down to the bed before the first layer
+    # (PrusaSlicer's MK4S: 7 mm of filament from Z 15 to 0.2), lands on the bed: no bead in the air
+    solid &= ~((traj.layer[rows][seg_of] < 0) & (tip[:, 2] * 1e3 > FIRST_LAYER_MAX_MM))
     xyz = np.concatenate([(centre + off)[solid], (centre - off)[wide & solid]])
     src = np.concatenate([seg_of[solid], seg_of[wide & solid]])
     rad = np.concatenate([radius[solid], radius[wide & solid]])

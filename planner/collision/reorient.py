@@ -31,6 +31,10 @@ class ReorientOptions:
     fine_spins_deg: tuple = tuple(range(0, 360, 30))
     fine_reach: int = 2
     max_states: int = 800
+    probe_tilts_deg: tuple = (0, 20, 30, 40)
+    probe_azimuths_deg: tuple = tuple(range(0, 360, 30))
+    probe_spins_deg: tuple = (0, 90, 180, 270)
+    hopeless_mm: float = 3.0
     joint_step_deg: float = 30.0        # largest joint step between neighbours
 
 
@@ -96,16 +100,31 @@ def _clear_states(rows, Rc, keep, traj, q, d, limit_m, ik, joint_ok, cell, measu
 def reorient_stretch(rows: np.ndarray, core: np.ndarray, free_ends: tuple[bool, bool],
                      traj, R: np.ndarray, q: np.ndarray, d: np.ndarray, ideal: np.ndarray,
                      s_mm: np.ndarray, limit_m: float, max_tilt_deg: float, ik, joint_ok, cell,
-                     measure, o: ReorientOptions = ReorientOptions()):
+                     measure, budget: float, o: ReorientOptions = ReorientOptions()):
     """One stretch (rows of one run, consecutive; `core` the rows under the limit and between
     them): returns (R (K, 3, 3), quat (K, 4), q (K, 6), d (K,), changed (K,)) for the rows, or None
-    where no sequence clears, and the number of poses measured."""
+    where no sequence clears, and the number of poses measured. A stretch whose grid would
+    measure more than `budget` poses is not searched (None, 0)."""
     K = len(rows)
+    grid = (len([t for t in o.tilts_deg if t <= max_tilt_deg + 1e-9]) * len(o.azimuths_deg)
+            * len(o.spins_deg))
+    if K * grid > budget:
+        return None, 0
+    # a quick look first: a row that no probe brings within `hopeless_mm` of the limit is
+    # deep in the part or the bed (a heat sink 7 mm inside a propeller's hub): not searched
+    c_rows = rows[core]
+    probe = _candidates(traj.normal[c_rows], max_tilt_deg, o.probe_tilts_deg,
+                        o.probe_azimuths_deg, o.probe_spins_deg)
+    seen, tried = _clear_states(c_rows, probe, np.zeros(len(c_rows), bool), traj, q, d,
+                                limit_m - o.hopeless_mm * 1e-3, ik, joint_ok, cell, measure)
+    if any(len(st[0]) == 0 for st in seen):
+        return None, tried
     cand = _candidates(traj.normal[rows], max_tilt_deg, o.tilts_deg, o.azimuths_deg,
                        o.spins_deg)
     Rc = np.concatenate([R[rows][:, None], cand], axis=1)          # state 0: keep the pose
-    states, tried = _clear_states(rows, Rc, np.ones(K, bool), traj, q, d, limit_m, ik, joint_ok,
-                                  cell, measure)
+    states, n = _clear_states(rows, Rc, np.ones(K, bool), traj, q, d, limit_m, ik, joint_ok,
+                              cell, measure)
+    tried += n
     # rows the grid does not clear: a finer grid near the cone's edge, where the rim clears
     lost = np.flatnonzero([len(st[0]) == 0 for st in states])
     # and their neighbours, so the sequence has states to pass through

@@ -37,8 +37,8 @@ class CollisionOptions:
                                                       # to the normal (each with a few spins)
     lean_spins_deg: tuple = (0, 45, -45, 90, -90)
     budget_passes: float = 16.0         # candidate poses tried <= this x rows + 200,000
-    reorient_poses: int = 500_000       # poses the per-row reorientation measures <= this
-                                        # + budget_passes x rows
+    reorient_poses: int = 400_000       # poses the per-row reorientation measures <= this
+    reorient_passes: float = 4.0        # + this x rows
     aim_tilts_deg: tuple = (20, 25, 30, 35, 40)     # axes tried anywhere in the cone, last
     aim_azimuths_deg: tuple = (0, 30, -30, 60, -60, 90, -90, 120, -120, 180)
 
@@ -293,7 +293,7 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
                            budget)
     # what no change faded along the path clears: each row its own orientation (reorient.py),
     # with a budget of its own (the dome meeting the bed measures about 250,000 poses here)
-    budget = [opts.budget_passes * len(traj) + opts.reorient_poses]
+    budget = [opts.reorient_passes * len(traj) + opts.reorient_poses]
     left = []
     for seg, rows, w in pending:
         free = (rows[0] == 0 or group[rows[0] - 1] != group[rows[0]],
@@ -302,7 +302,7 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
         if budget[0] > 0:
             got, tried = reorient_stretch(rows, (rows >= seg[0]) & (rows <= seg[1]), free, traj,
                                           R, q, d, ideal, s_mm, limit, max_tilt_deg, ik,
-                                          joint_ok, cell, measure)
+                                          joint_ok, cell, measure, budget[0])
             budget[0] -= tried
         if got is None:
             left.append((seg, rows, w))

@@ -50,7 +50,7 @@ def layer_height_mm(traj: Trajectory) -> float:
 
 
 def bead_heights_mm(tip_mm: np.ndarray, normal: np.ndarray, row: np.ndarray, run: np.ndarray,
-                    fallback_mm: float, every: int = 8, reach_mm: float = 1.5) -> np.ndarray:
+                    fallback_mm: float, every: int = 32, reach_mm: float = 1.5) -> np.ndarray:
     """The bead height at every sample (S,): per run, the median distance along n from a sample
     down to the nearest bead laid before it beneath it (within 60 deg of -n, up to reach_mm), or
     to the bed (z = 0) for a first layer. Layer labels cannot give it: a 5-axis or CAM file's
@@ -64,8 +64,10 @@ def bead_heights_mm(tip_mm: np.ndarray, normal: np.ndarray, row: np.ndarray, run
     ask[::max(1, every)] = True
     ask[np.r_[True, run[1:] != run[:-1]]] = True
     q = np.flatnonzero(ask)
-    k = int(min(16, S))
-    dist, idx = cKDTree(tip_mm).query(tip_mm[q], k=k, distance_upper_bound=reach_mm)
+    k = int(min(12, S))
+    # an unbalanced tree builds in half the time and answers these few queries as fast
+    tree = cKDTree(tip_mm, balanced_tree=False, compact_nodes=False)
+    dist, idx = tree.query(tip_mm[q], k=k, distance_upper_bound=reach_mm)
     dist, idx = dist.reshape(len(q), k), idx.reshape(len(q), k)
     found = np.isfinite(dist)
     idx = np.where(found, idx, 0)

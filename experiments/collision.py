@@ -1,5 +1,6 @@
 """Collision stage on sample files and analytic parts: clearance before and after avoidance, points
-adjusted, extra deviation from the normal, seconds (orientation vs collision stage).
+adjusted, extra deviation from the normal, seconds (orientation vs collision stage; wall, and the
+collision stage's CPU seconds).
 
 usage: python experiments/collision.py [--data DIR] [--max-points N] [--clearance MM] [--md OUT]
 Files with more extrusion points than --max-points are listed as skipped (the check costs far more
@@ -38,10 +39,10 @@ def run(name, tp, nr, cell, clearance_mm):
     t = time.perf_counter()
     traj, orep = plan_orientation(tp, nr, cell, oo)
     t_orient = time.perf_counter() - t
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     out, rep, part = _collision_stage(traj, cell, PlanOptions(
         orient=oo, collision=CollisionOptions(enabled=True, clearance_mm=clearance_mm)))
-    t_coll = time.perf_counter() - t
+    t_coll, c_coll = time.perf_counter() - t, time.process_time() - c
     from planner.collision import final_clearance
     after = final_clearance(out, cell, CollisionOptions(enabled=True, clearance_mm=clearance_mm),
                             part)
@@ -54,7 +55,7 @@ def run(name, tp, nr, cell, clearance_mm):
             "extra dev max deg": rep.extra_deviation_max_deg,
             "unresolved": rep.unresolved_count,
             "first unresolved": rep.unresolved[0]["what"] if rep.unresolved else "",
-            "orient s": t_orient, "collision s": t_coll}
+            "orient s": t_orient, "collision s": t_coll, "collision cpu s": c_coll}
 
 
 def main() -> int:

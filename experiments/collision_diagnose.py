@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 from planner import dwell  # noqa: E402
 from planner.cell import load_cell, tool_rotations  # noqa: E402
 from planner.collision import CollisionOptions, clearance, tool_shapes  # noqa: E402
-from planner.collision.part import layer_height_mm  # noqa: E402
+from planner.collision.part import bead_samples, layer_height_mm  # noqa: E402
 from planner.collision.shapes import lowest_offset, signed_distance  # noqa: E402
 from planner.collision.stage import printing_rows  # noqa: E402
 from planner.gcode import read_gcode  # noqa: E402
@@ -74,8 +74,9 @@ def main() -> int:
     printing = printing_rows(out, opts.collision.tip_exclude_mm)
     up_to = part.rows_of(out)
     grid = part.grid
-    h = layer_height_mm(full)
-    print(f"rows {len(out)} (full {len(full)}), layer height {h:.3f} mm, balls {len(grid)}, "
+    h = bead_samples(full).height_mm
+    print(f"rows {len(out)} (full {len(full)}), bead height (median) {h:.3f} mm (from the layer "
+          f"labels: {layer_height_mm(full):.3f}), balls {len(grid)}, "
           f"radius p50 {np.median(grid.radius_m) * 1e3:.3f} max {grid.radius_m.max() * 1e3:.3f}"
           f" mm; under before avoidance {rep.under_before_mm}; moved {rep.points_moved}; "
           f"unresolved {rep.unresolved_count}")

@@ -47,6 +47,13 @@ def run(name, tp, nr, cell, clearance_mm):
     after = final_clearance(out, cell, CollisionOptions(enabled=True, clearance_mm=clearance_mm),
                             part)
     d = after.distance_m * 1e3
+    # how abruptly the plan turns between neighbouring targets of a run (avoidance may swing it)
+    from planner.kinematics import quat_to_matrix
+    Rm = quat_to_matrix(out.quat_wxyz).reshape(-1, 3, 3)
+    same = (out.run[1:] == out.run[:-1]) & (out.run[1:] >= 0)
+    tr = np.einsum("kij,kij->k", Rm[1:], Rm[:-1])
+    turn = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))[same]
+    joint = np.degrees(np.abs(np.diff(out.q_rad, axis=0))).max(axis=1)[same]
     return {"part": name, "points": len(traj),
             "min before mm": rep.under_before_mm["min"], "rows under before": rep.under_before_mm["rows"],
             "min after mm": float(d.min()), "rows under after": int((d < clearance_mm - 1e-9).sum()),
@@ -54,6 +61,8 @@ def run(name, tp, nr, cell, clearance_mm):
             "extra dev mean deg": rep.extra_deviation_mean_deg,
             "extra dev max deg": rep.extra_deviation_max_deg,
             "unresolved": rep.unresolved_count,
+            "max turn deg": float(turn.max()) if turn.size else 0.0,
+            "max joint step deg": float(joint.max()) if joint.size else 0.0,
             "first unresolved": rep.unresolved[0]["what"] if rep.unresolved else "",
             "orient s": t_orient, "collision s": t_coll, "collision cpu s": c_coll}
 

@@ -2,10 +2,11 @@
 (grid.py bins them for the clearance queries).
 
 A bead is a stadium (width w from the extruded filament, height h measured on the part per run:
-bead_heights_mm) swept along
-each extruding segment; it is sampled every `spacing` along the path by balls: a bead much wider
-than high by two balls of radius h/2 at +-(w - h)/2 across the path, a roundish one by one ball of
-radius (w + h)/4. Between samples the union of balls dips by up to
+bead_heights_mm) swept along each extruding segment; it is sampled every `spacing` along the path
+by balls whose tops touch the tip: a bead much wider than high by two balls of radius h/2 at
++-(w - h)/2 across the path, a roundish one by one ball of radius (w + h)/4, a thread (less
+filament than an h x h square) by one ball of its own area; ooze below a tenth of that and the
+start code's prime in the air are left out. Between samples the union of balls dips by up to
 sqrt(r^2 + (spacing/2)^2) - r: the model is the balls, and the clearance is exact for them.
 """
 from __future__ import annotations

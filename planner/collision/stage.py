@@ -1,7 +1,8 @@
 """The collision stage, between orientation and timing: clearance of every pose to the part printed
 so far and the bed, and avoidance where it is under `--clearance`: first another spin about the
 tool axis, then the axis leaned back toward vertical or toward the normal inside the tilt cone;
-each change fades in and out along the run so the joints move smoothly. Rows nothing clears are
+each change fades in and out along the run so the joints move smoothly; where no single change
+clears a stretch, each row takes its own orientation (reorient.py). Rows nothing clears are
 marked REACH_COLLISION (the plan is infeasible, exit 3) with what would touch what.
 """
 from __future__ import annotations

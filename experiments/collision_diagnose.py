@@ -2,7 +2,8 @@
 independent brute force (every bead ball printed by then against each tool shape) names the
 nearest shape and the ball it meets: the row that laid that ball, how long before the tip's own
 row and how far back along the path, the ball's radius; and the clearance the pose would have
-with the file's own tool direction (-n, no tilt cap) instead of the plan's.
+with the file's own tool direction instead of the plan's: -n without the tilt cap for a 5-axis
+file, straight down for a 3-axis one (what its printer did).
 
 usage: python experiments/collision_diagnose.py FILE.gcode [--machine M] [--rows 12]
        [--clearance 1] [--tool NAME|FILE]
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +31,7 @@ from planner.gcode import read_gcode  # noqa: E402
 from planner.kinematics import matrix_to_quat, quat_to_matrix  # noqa: E402
 from planner.machine import load_machine  # noqa: E402
 from planner.orient import plan_orientation  # noqa: E402
+from planner.orient.options import FILE_DIRECTION_DEV_DEG  # noqa: E402
 from planner.pipeline import PlanOptions, _collision_stage, plan_normals  # noqa: E402
 from planner.reduce import reduce_points  # noqa: E402
 
@@ -64,6 +67,9 @@ def main() -> int:
     machine = load_machine(a.machine) if a.machine else None
     tp = read_gcode(a.gcode, machine=machine)
     nr = plan_normals(tp, opts.normals)
+    # as plan_gcode: the smoothing keeps close to a file's own tool directions
+    opts = replace(opts, orient=replace(opts.orient, max_dev_deg=(
+        FILE_DIRECTION_DEV_DEG if tp.tool_dir is not None else 0.0)))
     full, orep = plan_orientation(tp, nr, cell, opts.orient)
     traj = full
     if orep.unreachable_count == 0:
@@ -90,7 +96,8 @@ def main() -> int:
     # direction (-n, no tilt cap, the best of 8 spins about it) instead of the plan's
     dist = np.array([u["clearance_mm"] for u in rep.unresolved])
     spins = np.radians(np.arange(0, 360, 45.0))
-    Rf = tool_rotations(-out.normal[bad], spins).reshape(-1, 3, 3)
+    own_axis = -out.normal if tp.tool_dir is not None else np.tile([0.0, 0.0, -1.0], (len(out), 1))
+    Rf = tool_rotations(own_axis[bad], spins).reshape(-1, 3, 3)
     rep_rows = np.repeat(bad, len(spins))
     cf = clearance(np.repeat(out.xyz_m[bad], len(spins), 0), matrix_to_quat(Rf), up_to[rep_rows],
                    printing[rep_rows], shapes, grid, opts.collision.cap * 1e-3)
@@ -114,7 +121,7 @@ def main() -> int:
         R = R_all[i]
         sh = shapes.printing if printing[i] else shapes.whole
         d, name, ball, what = nearest(sh, out.xyz_m[i], R, up_to[i], grid)
-        axis_file = -out.normal[i] / np.linalg.norm(out.normal[i])
+        axis_file = own_axis[i] / np.linalg.norm(own_axis[i])
         dev = np.degrees(np.arccos(np.clip(R[:, 2] @ axis_file, -1, 1)))
         tilt = np.degrees(np.arccos(np.clip(-R[2, 2], -1, 1)))
         # the file's own direction: the best of 24 spins about it

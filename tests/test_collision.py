@@ -389,3 +389,27 @@ def test_a_prime_on_the_way_down_before_the_first_layer_is_no_bead_in_the_air(tm
     assert len(beads) > 20
     assert (beads.xyz_m[:, 2] + beads.radius_m).max() <= 0.6e-3 + 1e-9
     assert (beads.layer < 0).any()                  # the purge line on the bed stays
+
+
+def test_what_nothing_clears_is_leaned_where_that_lessens_the_contact():
+    """The wall beside a 35 deg slope cannot be cleared (experiments/dome_rim.py --part wall);
+    its rows stay listed, but a stretch that stands upright comes less close is moved so, and no
+    row comes closer than it was (or under the limit from above it)."""
+    cell = load_cell()
+    tp, nr = cp.wall_beside_slope(height=20.0, layers=1)
+    traj, _ = plan_orientation(tp, nr, cell, OrientOptions(max_tilt_deg=40))
+    opts = PlanOptions(orient=OrientOptions(max_tilt_deg=40),
+                       collision=CollisionOptions(enabled=True, clearance_mm=1.0))
+    out, rep, _ = _collision_stage(traj, cell, opts)
+    assert rep.unresolved_count > 0
+    shapes = tool_shapes(cell, opts.collision)
+    grid = build_grid(bead_samples(traj))
+    rows = np.arange(len(traj))
+    pr = printing_rows(traj)
+    before = clearance(traj.xyz_m, traj.quat_wxyz, rows, pr, shapes, grid, 2e-3).distance_m
+    after = clearance(out.xyz_m, out.quat_wxyz, rows, pr, shapes, grid, 2e-3).distance_m
+    assert np.all(after >= np.minimum(before, 1e-3) - 1e-9)
+    listed = np.array([u["index"] for u in rep.unresolved])
+    gain = after[listed] - before[listed]
+    assert (gain >= 0.1e-3 - 1e-9).sum() >= 10
+    assert np.all(after[listed] < 1e-3)

@@ -21,6 +21,8 @@ from .part import bead_samples
 from .reorient import reorient_stretch
 from .shapes import without_tip
 
+LESSEN_MM = 0.1     # what no orientation clears is still moved where it comes this much less close
+
 
 @dataclass(frozen=True)
 class CollisionOptions:
@@ -313,6 +315,14 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
         R[r], quat[r], q[r], d[r] = Rk[changed], qk_quat[changed], qk[changed], dk[changed]
         moved_lean[r] = True
     pending = left
+    # what nothing clears: the stretch leaned to vertical where that at least lessens the contact
+    # (a 3-axis file's own nozzle; the NX part's heater block was 2 mm in the part at 40 deg of
+    # tilt and clear of it upright)
+    if pending:
+        lessen = [("vertical", f, np.radians(a)) for f in (1.0, 0.6) for a in (0, 90, 180, -90)]
+        _avoid(list(pending), lessen, traj, R, q, quat, d, ideal, limit, max_tilt_deg, ik,
+               joint_ok, cell, measure, moved_spin, moved_lean,
+               [opts.budget_passes * len(traj) + 200_000], clear=False)
     unresolved_rows = sorted(int(x) for seg, rows, _ in pending
                              for x in rows[(rows >= seg[0]) & (rows <= seg[1])]
                              if d[x] < limit - 1e-12)
@@ -433,11 +443,13 @@ def summarise(rep: CollisionReport, traj: Trajectory, c: Clearance | None, names
 
 
 def _avoid(pending, candidates, traj, R, q, quat, d, ideal, limit, max_tilt_deg, ik,
-                 joint_ok, cell, measure, moved_spin, moved_lean, budget):
+                 joint_ok, cell, measure, moved_spin, moved_lean, budget, clear=True):
     """Try the candidates in order on every pending segment (seg, rows, fade weights); a segment
     takes the first candidate that clears its core and leaves no row of its fade worse than it
     was (under the limit), within the cone, on the run's IK branch and joint margins. Updates
-    R, q, quat, d and the moved flags in place; returns the segments left."""
+    R, q, quat, d and the moved flags in place; returns the segments left. `clear=False`: a
+    candidate is taken where it only lifts the core's least clearance by LESSEN_MM with no row
+    worse (the rows stay listed, nearer the truth of what touches)."""
     vertical = np.array([0.0, 0.0, -1.0])
     for kind, amount, spin in candidates:
         if not pending or budget[0] <= 0:
@@ -476,9 +488,16 @@ def _avoid(pending, candidates, traj, R, q, quat, d, ideal, limit, max_tilt_deg,
         ok &= ~(same & (step > 20.0))
         c = measure(rows, traj.xyz_m[rows], qn_quat).distance_m
         ok &= c >= np.minimum(limit, d[rows]) - 1e-12
-        ok &= ~core | (c >= limit - 1e-12)
+        if clear:
+            ok &= ~core | (c >= limit - 1e-12)
         seg_ok = np.ones(len(pending), bool)
         np.logical_and.at(seg_ok, sid, ok)
+        if not clear:
+            gain = np.full(len(pending), np.inf)
+            before = np.full(len(pending), np.inf)
+            np.minimum.at(gain, sid[core], c[core])
+            np.minimum.at(before, sid[core], d[rows][core])
+            seg_ok &= gain >= before + LESSEN_MM * 1e-3
         take = seg_ok[sid]
         r = rows[take]
         R[r], quat[r], q[r], d[r] = Rn[take], qn_quat[take], qn[take], c[take]

@@ -6,6 +6,7 @@ ignored, so this bounds what any planner could do) and the best clearance is kep
 nearest in that best pose.
 
 usage: python experiments/dome_rim.py [--max-tilt 40] [--clearance 1] [--layers 1] [--part wall]
+       [--spacing MM]
 """
 from __future__ import annotations
 
@@ -61,9 +62,10 @@ def main() -> int:
     ap.add_argument("--rows", type=int, default=20, help="unresolved rows to search (spread)")
     ap.add_argument("--part", choices=("dome", "wall"), default="dome",
                     help="the dome meeting the bed, or the wall beside a 35 deg slope")
+    ap.add_argument("--spacing", type=float, default=4.0, help="dome: mm between raster lines")
     a = ap.parse_args()
     cell = load_cell()
-    tp, nr = (cp.dome_on_bed(layers=a.layers) if a.part == "dome"
+    tp, nr = (cp.dome_on_bed(layers=a.layers, spacing_mm=a.spacing) if a.part == "dome"
               else cp.wall_beside_slope(height=20.0, layers=a.layers))
     oo = OrientOptions(max_tilt_deg=a.max_tilt)
     traj, _ = plan_orientation(tp, nr, cell, oo)

@@ -114,7 +114,8 @@ def main() -> int:
     pick = bad[np.linspace(0, bad.size - 1, min(a.rows, bad.size)).astype(int)]
     R_all = quat_to_matrix(out.quat_wxyz).reshape(-1, 3, 3)
     print("| row | layer | tip z mm | printing | plan tilt deg | plan vs file axis deg | "
-          "clearance mm | nearest | ball row lag | ball path mm back | same run | ball r mm, seen from the tip | "
+          "clearance mm | nearest | ball row lag | ball path mm back | same run | "
+          "ball r mm, seen from the tip | "
           "file axis: clearance mm, nearest |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for i in pick:

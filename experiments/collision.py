@@ -1,5 +1,6 @@
 """Collision stage on sample files and analytic parts: clearance before and after avoidance, points
-adjusted, extra deviation from the normal, seconds (orientation vs collision stage).
+adjusted, extra deviation from the normal, seconds (orientation vs collision stage; wall, and the
+collision stage's CPU seconds).
 
 usage: python experiments/collision.py [--data DIR] [--max-points N] [--clearance MM] [--md OUT]
 Files with more extrusion points than --max-points are listed as skipped (the check costs far more
@@ -38,14 +39,21 @@ def run(name, tp, nr, cell, clearance_mm):
     t = time.perf_counter()
     traj, orep = plan_orientation(tp, nr, cell, oo)
     t_orient = time.perf_counter() - t
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     out, rep, part = _collision_stage(traj, cell, PlanOptions(
         orient=oo, collision=CollisionOptions(enabled=True, clearance_mm=clearance_mm)))
-    t_coll = time.perf_counter() - t
+    t_coll, c_coll = time.perf_counter() - t, time.process_time() - c
     from planner.collision import final_clearance
     after = final_clearance(out, cell, CollisionOptions(enabled=True, clearance_mm=clearance_mm),
                             part)
     d = after.distance_m * 1e3
+    # how abruptly the plan turns between neighbouring targets of a run (avoidance may swing it)
+    from planner.kinematics import quat_to_matrix
+    Rm = quat_to_matrix(out.quat_wxyz).reshape(-1, 3, 3)
+    same = (out.run[1:] == out.run[:-1]) & (out.run[1:] >= 0)
+    tr = np.einsum("kij,kij->k", Rm[1:], Rm[:-1])
+    turn = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))[same]
+    joint = np.degrees(np.abs(np.diff(out.q_rad, axis=0))).max(axis=1)[same]
     return {"part": name, "points": len(traj),
             "min before mm": rep.under_before_mm["min"], "rows under before": rep.under_before_mm["rows"],
             "min after mm": float(d.min()), "rows under after": int((d < clearance_mm - 1e-9).sum()),
@@ -53,8 +61,10 @@ def run(name, tp, nr, cell, clearance_mm):
             "extra dev mean deg": rep.extra_deviation_mean_deg,
             "extra dev max deg": rep.extra_deviation_max_deg,
             "unresolved": rep.unresolved_count,
+            "max turn deg": float(turn.max()) if turn.size else 0.0,
+            "max joint step deg": float(joint.max()) if joint.size else 0.0,
             "first unresolved": rep.unresolved[0]["what"] if rep.unresolved else "",
-            "orient s": t_orient, "collision s": t_coll}
+            "orient s": t_orient, "collision s": t_coll, "collision cpu s": c_coll}
 
 
 def main() -> int:

@@ -3,6 +3,7 @@ on a dome whose rim meets the bed, and a part nothing can clear (exit 3, reason 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import subprocess
 import sys
 from pathlib import Path
@@ -153,15 +154,36 @@ def test_clearance_matches_brute_force_on_random_poses(dome):
 def test_dome_meeting_the_bed_plans_without_touching_it(dome):
     cell, traj = dome
     opts = PlanOptions(collision=CollisionOptions(enabled=True, clearance_mm=0.0))
+    _plans_clear(cell, traj, opts, 0.0)
+
+
+def test_dome_meeting_the_bed_keeps_1_mm_by_per_row_orientations():
+    """The issue's dome (80 mm, R 50, 40 deg cone): its rim rows clear 1 mm only at tilts of
+    28-40 deg, each row at its own axis (experiments/dome_rim.py); the plan finds such a
+    sequence, within the cone, on the runs' IK branches, no joint stepping more than 30 deg."""
+    cell = load_cell()
+    tp, nr = cp.dome_on_bed(layers=1)
+    traj, _ = plan_orientation(tp, nr, cell, OrientOptions(max_tilt_deg=40))
+    opts = PlanOptions(orient=OrientOptions(max_tilt_deg=40),
+                       collision=CollisionOptions(enabled=True, clearance_mm=1.0))
+    out = _plans_clear(cell, traj, opts, 1.0)
+    same = (out.run[1:] == out.run[:-1]) & (out.run[1:] >= 0)
+    assert np.degrees(np.abs(np.diff(out.q_rad, axis=0)))[same].max() <= 30.0 + 1e-6
+    assert np.array_equal(out.branch, traj.branch)
+
+
+def _plans_clear(cell, traj, opts, limit_mm):
+    """The stage's plan of traj has no row under limit_mm (measured anew on the plan's poses)."""
     out, rep, _ = _collision_stage(traj, cell, opts)
     assert rep.under_before_mm["min"] < -1.0          # the plain plan drives into the bed
     assert rep.unresolved_count == 0 and rep.points_moved > 0
     shapes = tool_shapes(cell, opts.collision)
     beads = bead_samples(out)
     c = clearance(out.xyz_m, out.quat_wxyz, np.arange(len(out)), printing_rows(out), shapes,
-                  build_grid(beads), 1e-3)
-    assert c.distance_m.min() >= -1e-9
+                  build_grid(beads), limit_mm * 1e-3 + 1e-3)
+    assert c.distance_m.min() >= limit_mm * 1e-3 - 1e-9
     assert np.all(out.tilt_deg <= 40 + 1e-6)
+    return out
 
 
 def test_nothing_clears_exit_3_with_reason_collision(tmp_path):
@@ -295,3 +317,99 @@ def test_forearm_against_the_tool_matches_dense_samples():
     assert np.abs(got.distance_m[tool_rows] - want[tool_rows]).max() < 1e-6
     assert np.all(got.distance_m <= want + 1e-9)
     assert " vs " in got.describe(int(np.flatnonzero(tool_rows)[0]))
+
+
+def _stacked_walls(pitch_mm=0.25, lines=12, e_per_mm=0.033):
+    """Two walls of straight lines stacked pitch_mm apart, the second on a pedestal 10 mm up,
+    labelled as two layers (as a file whose layers are read from Z reads a curved shell): the
+    layer labels' medians are 10 mm apart, the beads pitch_mm."""
+    from orient_parts import build
+    runs, normals, layer_of = [], [], []
+    x = np.arange(-10.0, 10.0 + 1e-9, 1.0)
+    for wall, (y0, z0) in enumerate(((-5.0, 0.0), (5.0, 10.0))):
+        for k in range(lines):
+            xs = x if k % 2 == 0 else x[::-1]
+            runs.append(np.stack([xs + 100.0, np.full_like(xs, y0 + 100.0),
+                                  np.full_like(xs, z0 + pitch_mm * (k + 1))], axis=1))
+            normals.append(np.tile([0.0, 0.0, 1.0], (len(xs), 1)))
+            layer_of.append(wall)
+    tp, nr = build(runs, normals, layer_of)
+    tp = replace(tp, e_mm=tp.e_mm * (e_per_mm / 0.033))
+    traj, _ = plan_orientation(tp, nr, load_cell(), OrientOptions(max_tilt_deg=40))
+    return traj
+
+
+def test_bead_height_is_measured_on_the_part_not_read_from_layer_labels():
+    """S4_Slicer's file reads as 2 layers 15 mm apart: the bead height must come from the beads
+    beneath (here 0.25 mm), and every ball stays under the tip that laid it."""
+    from planner.collision.part import layer_height_mm
+    traj = _stacked_walls(pitch_mm=0.25)
+    assert layer_height_mm(traj) == pytest.approx(1.0)     # what the labels give (clipped)
+    beads = bead_samples(traj)
+    assert beads.height_mm == pytest.approx(0.25, abs=0.01)
+    tip_z = traj.xyz_m[beads.row, 2]
+    assert np.all(beads.xyz_m[:, 2] + beads.radius_m <= tip_z + 1e-9)
+    # a 0.32 x 0.25 mm bead: one ball of (w + h) / 4 = 0.14 mm (the labels' 1 mm gave 0.5 mm)
+    assert beads.radius_m.max() == pytest.approx((0.033 * FILAMENT / 0.25 + 0.25) / 4e3, rel=0.02)
+
+
+def test_strings_are_threads_and_ooze_is_no_obstacle():
+    """Less filament than fills an h x h square is a round thread of that area under the tip;
+    a tenth of that (a turntable sweep laying 0.01 mm over 20 mm) is no obstacle at all."""
+    h = 0.25
+    full = _stacked_walls(pitch_mm=h, lines=4, e_per_mm=0.45 * h / FILAMENT)
+    thread = _stacked_walls(pitch_mm=h, lines=4, e_per_mm=0.5 * h * h / FILAMENT)
+    ooze = _stacked_walls(pitch_mm=h, lines=4, e_per_mm=0.05 * h * h / FILAMENT)
+    bf, bt, bo = (bead_samples(t, height_mm=h) for t in (full, thread, ooze))
+    assert bf.radius_m.max() == pytest.approx((0.45 + h) / 4 * 1e-3)   # a bead 0.45 x 0.25
+    r = np.sqrt(0.5 * h * h / np.pi) * 1e-3
+    assert np.allclose(bt.radius_m, r, rtol=1e-3)
+    assert np.allclose(bt.xyz_m[:, 2] + bt.radius_m, thread.xyz_m[bt.row, 2], atol=1e-9)
+    assert len(bo) == 0 and len(bf) > 0
+
+
+FILAMENT = np.pi * 0.875 ** 2
+
+
+def test_a_prime_on_the_way_down_before_the_first_layer_is_no_bead_in_the_air(tmp_path):
+    """The MK4S start code primes 7 mm of filament while it moves from Z 15 down to the bed:
+    that material lands on the bed, so nothing of it is modelled above the first layer's height
+    (a 45 deg bead in the air met the nozzle of the first layer's first point)."""
+    gcode = tmp_path / "prime.gcode"
+    lines = ["G21", "G90", "M83", "G0 X90 Y100 Z15 F3000", "G0 E7 X105 Z0.2 F500",
+             "G0 X140 Z0.2 E5 F1000", ";LAYER_CHANGE", ";Z:0.2", "G1 Z0.2 F600"]
+    lines += [f"G1 X{110 + k} Y{100 + (k % 2) * 0.4} E0.03 F1200" for k in range(20)]
+    gcode.write_text("\n".join(lines) + "\n")
+    from planner.gcode import read_gcode
+    from planner.pipeline import plan_normals
+    tp = read_gcode(gcode)
+    traj, _ = plan_orientation(tp, plan_normals(tp, PlanOptions().normals), load_cell(),
+                               OrientOptions(max_tilt_deg=40))
+    beads = bead_samples(traj)
+    assert len(beads) > 20
+    assert (beads.xyz_m[:, 2] + beads.radius_m).max() <= 0.6e-3 + 1e-9
+    assert (beads.layer < 0).any()                  # the purge line on the bed stays
+
+
+def test_what_nothing_clears_is_leaned_where_that_lessens_the_contact():
+    """The wall beside a 35 deg slope cannot be cleared (experiments/dome_rim.py --part wall);
+    its rows stay listed, but a stretch that stands upright comes less close is moved so, and no
+    row comes closer than it was (or under the limit from above it)."""
+    cell = load_cell()
+    tp, nr = cp.wall_beside_slope(height=20.0, layers=1)
+    traj, _ = plan_orientation(tp, nr, cell, OrientOptions(max_tilt_deg=40))
+    opts = PlanOptions(orient=OrientOptions(max_tilt_deg=40),
+                       collision=CollisionOptions(enabled=True, clearance_mm=1.0))
+    out, rep, _ = _collision_stage(traj, cell, opts)
+    assert rep.unresolved_count > 0
+    shapes = tool_shapes(cell, opts.collision)
+    grid = build_grid(bead_samples(traj))
+    rows = np.arange(len(traj))
+    pr = printing_rows(traj)
+    before = clearance(traj.xyz_m, traj.quat_wxyz, rows, pr, shapes, grid, 2e-3).distance_m
+    after = clearance(out.xyz_m, out.quat_wxyz, rows, pr, shapes, grid, 2e-3).distance_m
+    assert np.all(after >= np.minimum(before, 1e-3) - 1e-9)
+    listed = np.array([u["index"] for u in rep.unresolved])
+    gain = after[listed] - before[listed]
+    assert (gain >= 0.1e-3 - 1e-9).sum() >= 10
+    assert np.all(after[listed] < 1e-3)

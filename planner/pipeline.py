@@ -19,7 +19,6 @@ from .cell import Cell, load_cell
 from .collision import CollisionOptions, CollisionReport
 from .errors import InfeasiblePlan, InputError
 from .file_normals import normals_from_file
-from .orient.options import FILE_DIRECTION_DEV_DEG
 from .machine import load_machine
 from .gcode import read_gcode, z_drops
 from .normals import NormalOptions, Normals, estimate_normals
@@ -237,9 +236,6 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     stage_s["normals"] = time.perf_counter() - t
     if tp.tool_dir is not None:
         nr = _note_steep_file_directions(nr, opts.orient.max_tilt_deg)
-    if opts.orient.max_dev_deg is None:
-        opts = replace(opts, orient=replace(opts.orient, max_dev_deg=(
-            FILE_DIRECTION_DEV_DEG if tp.tool_dir is not None else 0.0)))
 
     placement = None
     if opts.orient.place == "auto":

@@ -9,7 +9,7 @@ listed in the report; the CLI decides (exit 3).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -21,7 +21,7 @@ from .axis import (axis_rate_deg_mm, clip_tilt_vector, plan_axes, seed_axes_rota
                    tilt_vector, tool_rotation)
 from .classify import classify
 from .joints import finish_joints, ik_on_branch, pick_branch_q, slack_deg
-from .options import OrientOptions, OrientReport
+from .options import FILE_DIRECTION_DEV_DEG, OrientOptions, OrientReport
 from .place import place
 from .repair import RepairBudget, RefineWeights, RepairCounts, repair
 from .runs import arc_steps_mm, blocks, cumulative_s, group_bounds, groups_of
@@ -89,8 +89,8 @@ def attempt(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.nd
         if tilt <= 0:
             axis = np.tile([0.0, 0.0, -1.0], (N, 1))
         else:
-            axis, _ = plan_axes(n, xyz_mm, group, tilt, smooth, curve,
-                                max_dev_deg=(opts.max_dev_deg or 0.0) if method == "optimize" else 0.0)
+            max_dev = (opts.max_dev_deg or 0.0) if method == "optimize" else 0.0
+            axis, _ = plan_axes(n, xyz_mm, group, tilt, smooth, curve, max_dev_deg=max_dev)
         spin, branch, stations = plan_spins(kin, cell, opts, lim_choice, xyz_m, axis, group, ds,
                                             s_mm, fixed_spin=method == "clip",
                                             exclude=strategy.exclude)
@@ -117,6 +117,8 @@ def plan_orientation(tp: Toolpath, normals, cell, opts: OrientOptions = OrientOp
     """Tool pose and joints for every row of `normals` (extrusion points incl. run starts)."""
     from .search import search
     opts.validate()
+    if opts.max_dev_deg is None:    # the file's own tool directions are followed, estimates not
+        opts = replace(opts, max_dev_deg=FILE_DIRECTION_DEV_DEG if tp.tool_dir is not None else 0.0)
     t0 = time.perf_counter()
     stage_s = {"fast": 0.0, "search": 0.0, "check": 0.0}
     order = np.argsort(np.asarray(normals.rows), kind="stable")

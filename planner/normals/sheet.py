@@ -354,7 +354,7 @@ def _layer_normals(pts: np.ndarray, extra: np.ndarray, opts: NormalOptions, laye
             radius = float(np.clip(want, r_probe, 4 * r_probe))
             notes.noisy.append((layer, noise, radius))
     if noisy:
-        fit = _fit_at_centres if radius >= 3.0 else _quadric_fit
+        fit = _fit_at_centres if radius >= 2.0 * r_probe else _quadric_fit   # wide: per cell
         f = fit(cloud, tree, real, radius, cubic=True)
         return f.normal[inv], (f.offset > 0.3)[inv], stands
     if opts.method == "fit":

@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tables import emit   # experiments/ is on the path when this script runs
+
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = {10_000: (28.0, 2), 100_000: (70.0, 4), 1_000_000: (150.0, 9)}
 BAR = 0.25
@@ -97,9 +99,7 @@ def main() -> int:
         md.append(f"\n100k: +{by[100_000]['cpu_extra_pct']} % CPU "
                   f"({'within' if ok else 'over'} the {100 * BAR:.0f} % bar)")
     text = "\n".join(md) + "\n"
-    print(text)
-    if a.md:
-        Path(a.md).write_text(text)
+    emit(text, a.md)
     if a.json:
         Path(a.json).write_text(json.dumps({"rows": rows, "ratio_1m_100k": ratio}, indent=1))
     return 0

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from planner.cell import load_cell  # noqa: E402
-from tables import markdown_table  # noqa: E402
+from tables import emit, markdown_table  # noqa: E402
 from planner.collision import CollisionOptions  # noqa: E402
 from planner.gcode import read_gcode  # noqa: E402
 from planner.normals import estimate_normals  # noqa: E402
@@ -96,9 +96,7 @@ def main() -> int:
     text = markdown_table(rows, list(rows[0]) if rows else [])
     if skipped:
         text += "\nSkipped: " + "; ".join(skipped) + "\n"
-    print(text)
-    if a.md:
-        Path(a.md).write_text(text)
+    emit(text, a.md)
     return 0
 
 

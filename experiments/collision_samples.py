@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from tables import markdown_table
+from tables import emit, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 # files with rotary words are planned with the machine they were written for (as in the tests)
@@ -77,9 +77,7 @@ def main() -> int:
     # a file the planner refused shows its message where the first collision would stand
     text = markdown_table([dict(r, first_collision=r["error"]) if "error" in r else r
                            for r in rows], cols)
-    print(text)
-    if a.md:
-        Path(a.md).write_text(text)
+    emit(text, a.md)
     return 0
 
 

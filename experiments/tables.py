@@ -1,6 +1,8 @@
 """Markdown tables for the experiments' printouts (floats to two decimals, missing values blank)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 
 def markdown_table(rows: list[dict], cols: list[str]) -> str:
     def cell(v) -> str:
@@ -8,3 +10,10 @@ def markdown_table(rows: list[dict], cols: list[str]) -> str:
     md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     md += ["| " + " | ".join(cell(r.get(c)) for c in cols) + " |" for r in rows]
     return "\n".join(md) + "\n"
+
+
+def emit(text: str, md: str | None) -> None:
+    """Print a table, and write it to `md` too when given."""
+    print(text)
+    if md:
+        Path(md).write_text(text)

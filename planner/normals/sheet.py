@@ -501,8 +501,9 @@ def estimate_normals(tp: Toolpath, opts: NormalOptions = NormalOptions(), progre
         ls = sorted(set(x[0] for x in notes.noisy))
         sig = max(x[1] for x in notes.noisy)
         rad = max(x[2] for x in notes.noisy)
+        usual = "the mesh" if opts.method == "delaunay" else f"the {opts.fit_radius_mm:g} mm fit"
         warnings.append(f"normals: layers {_ranges(ls)}: z noise up to {sig:.3f} mm, local fit over "
-                        f"{rad:.1f} mm used instead of the mesh")
+                        f"{rad:.1f} mm used instead of {usual}")
     if notes.outliers:
         worst = max(x[1] for x in notes.outliers)
         warnings.append(f"normals: layers {_ranges([x[0] for x in notes.outliers])}: a few points off the "

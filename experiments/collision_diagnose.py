@@ -108,6 +108,16 @@ def main() -> int:
           f"{int((best_file < 0).sum())}, 0..{lim:g} mm: "
           f"{int(((best_file >= 0) & (best_file < lim)).sum())}, clears: "
           f"{int((best_file >= lim).sum())}")
+    # the file's direction where it lies within the tilt cone (a 5-axis file's axis beyond it is
+    # no pose the plan may take): the same counts over those rows
+    unit = own_axis[bad] / np.linalg.norm(own_axis[bad], axis=1, keepdims=True)
+    tilt_file = np.degrees(np.arccos(np.clip(-unit[:, 2], -1, 1)))
+    inside = tilt_file <= opts.orient.max_tilt_deg + 1e-6
+    print(f"file axis within the {opts.orient.max_tilt_deg:g} deg cone on {int(inside.sum())} of "
+          f"{bad.size}: there plan < 0 mm: {int((dist[inside] < 0).sum())}, file axis < 0 mm: "
+          f"{int((best_file[inside] < 0).sum())}; rows in contact where the file axis is not: "
+          f"{int(((dist < 0) & (best_file >= 0)).sum())} "
+          f"({int(((dist < 0) & (best_file >= 0) & inside).sum())} of them within the cone)")
     step = np.zeros(len(full))
     step[1:] = np.linalg.norm(np.diff(full.xyz_m, axis=0), axis=1) * 1e3
     s_full = np.cumsum(step)

@@ -55,3 +55,28 @@ def wall_beside_slope(height: float = 30.0, layers: int = 2, step_mm: float = 1.
             _add_run(runs, normals, layer_of, surf, np.full_like(y, x0), y, 1 + L,
                      (100.0, 100.0))
     return build(runs, normals, layer_of)
+
+
+
+def channel_beside_post(tilt_deg: float = 20.0, channel_mm: float = 20.0, post_x: float = 36.0,
+                        end_x: float = 46.0, step_mm: float = 1.0):
+    """A line printed last on the bed between two walls 31 mm apart (printed first, 25 mm tall,
+    `channel_mm` long), then out of the channel past a post on one side. Its normals lean
+    `tilt_deg` toward one wall: tilted so, the heat sink (radius 15 mm, 15 mm up) is in that
+    wall; upright it passes 0.5 mm from each (no orientation keeps 1 mm); past the channel the
+    tilted tool passes the post, an upright one meets it."""
+    runs, normals, layer_of = [], [], []
+    xs = np.arange(0.0, channel_mm + 1e-9, step_mm)
+    px = np.arange(post_x, post_x + 4.0 + 1e-9, step_mm)
+    for k in range(84):
+        def flat(x, yy, L, z=0.3 + 0.3 * k):
+            return np.full_like(x, z), np.tile([0.0, 0.0, 1.0], (len(x), 1))
+        for x, y0 in ((xs, -15.5), (xs[::-1], 15.5), (px, 12.0)):
+            _add_run(runs, normals, layer_of, flat, x, np.full_like(x, y0), 0, (100.0, 100.0))
+    t = np.radians(tilt_deg)
+
+    def leaning(x, yy, L):
+        return np.full_like(x, 0.3), np.tile([0.0, -np.sin(t), np.cos(t)], (len(x), 1))
+    x = np.arange(-5.0, end_x + 1e-9, step_mm)
+    _add_run(runs, normals, layer_of, leaning, x, np.zeros_like(x), 1, (100.0, 100.0))
+    return build(runs, normals, layer_of)

@@ -413,3 +413,47 @@ def test_what_nothing_clears_is_leaned_where_that_lessens_the_contact():
     gain = after[listed] - before[listed]
     assert (gain >= 0.1e-3 - 1e-9).sum() >= 10
     assert np.all(after[listed] < 1e-3)
+
+
+def test_a_stretch_whose_upright_fade_meets_a_post_is_leaned_row_by_row():
+    """A line in a channel whose walls its tilted heat sink enters (upright it passes 0.5 mm
+    from each: nothing keeps 1 mm), then past a post an upright tool meets. Leaned upright as
+    one change faded over 8 mm, the fade meets the post, so that stretch kept its contact
+    (lessening off); row by row the channel rows stand upright and the post's rows stay tilted:
+    no row is in contact where the vertical nozzle is not, none comes closer than it was."""
+    cell = load_cell()
+    tp, nr = cp.channel_beside_post(channel_mm=12.0, post_x=28.0, end_x=36.0)
+    oo = OrientOptions(max_tilt_deg=40)
+    traj, _ = plan_orientation(tp, nr, cell, oo)
+    shapes = tool_shapes(cell, CollisionOptions())
+    grid = build_grid(bead_samples(traj))
+    rows, pr = np.arange(len(traj)), printing_rows(traj)
+    line = np.flatnonzero(traj.layer == 1)
+
+    def clear_mm(t, sel=slice(None)):
+        return clearance(t.xyz_m[sel], t.quat_wxyz[sel], rows[sel], pr[sel], shapes, grid,
+                         2e-3).distance_m * 1e3
+    from planner.cell import tool_rotations
+    from planner.kinematics import matrix_to_quat
+    upright = np.max([clearance(traj.xyz_m[line], matrix_to_quat(np.repeat(Rk[None], len(line), 0)),
+                                rows[line], pr[line], shapes, grid, 2e-3).distance_m * 1e3
+                      for Rk in tool_rotations(np.array([[0.0, 0.0, -1.0]]),
+                                               np.radians(np.arange(0, 360, 45.0)))[0]], axis=0)
+    before = clear_mm(traj)
+
+    def plan(**kw):
+        out, rep, _ = _collision_stage(traj, cell, PlanOptions(
+            orient=oo, collision=CollisionOptions(**kw)))
+        return out, rep, clear_mm(out)
+    _, _, c_off = plan(lessen_poses=0, lessen_passes=0)
+    assert ((c_off[line] < 0) & (upright >= 0)).sum() >= 10
+    out, rep, c = plan()
+    assert rep.unresolved_count > 0                         # 1 mm stays out of reach
+    assert not np.any((c[line] < 0) & (upright >= 0))
+    assert (c[line] < 0).sum() <= (upright < 0).sum()
+    assert np.all(c >= np.minimum(before, 1.0) - 1e-6)
+    assert np.all(out.tilt_deg <= 40 + 1e-6) and np.array_equal(out.branch, traj.branch)
+    moved = np.any(out.quat_wxyz != traj.quat_wxyz, axis=1)
+    pair = (out.run[1:] == out.run[:-1]) & (out.run[1:] >= 0) & (moved[1:] | moved[:-1])
+    assert pair.any()
+    assert np.degrees(np.abs(np.diff(out.q_rad, axis=0)))[pair].max() <= 30.0 + 1e-6

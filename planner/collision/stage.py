@@ -17,7 +17,9 @@ from ..kinematics import branch_of, matrix_to_quat, quat_to_matrix
 from ..trajectory import REACH_COLLISION, REACH_OK, Trajectory
 from .clearance import Clearance, ToolShapes, clearance
 from .grid import BeadGrid, build_grid
+from .poses import rotate_about as _rotate_about, tilt_deg as _tilt_deg, toward as _toward
 from .part import bead_samples
+from .lessen import lessen as lessen_rows
 from .reorient import reorient_stretch
 from .shapes import without_tip
 
@@ -43,6 +45,8 @@ class CollisionOptions:
     reorient_poses: int = 400_000       # poses the per-row reorientation measures <= this
     reorient_passes: float = 4.0        # + this x rows
     aim_tilts_deg: tuple = (20, 25, 30, 35, 40)     # axes tried anywhere in the cone, last
+    lessen_poses: int = 400_000         # poses the row-by-row lessening measures <= this
+    lessen_passes: float = 4.0          # + this x rows
     aim_azimuths_deg: tuple = (0, 30, -30, 60, -60, 90, -90, 120, -120, 180)
 
     @property
@@ -165,29 +169,6 @@ def _path_mm(traj: Trajectory, group: np.ndarray) -> np.ndarray:
     s = np.cumsum(step)
     first = np.maximum.accumulate(np.where(~same, np.arange(len(s)), 0))
     return s - s[first]
-
-
-def _rotate_about(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotation matrices (K, 3, 3) by angle (K,) about unit axes (K, 3) (Rodrigues)."""
-    a = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-15)
-    c, s = np.cos(angle)[:, None, None], np.sin(angle)[:, None, None]
-    K = np.zeros((len(a), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = a[:, 2], -a[:, 1], a[:, 0]
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
-
-
-def _toward(R: np.ndarray, target: np.ndarray, frac: np.ndarray) -> np.ndarray:
-    """R with its z axis turned `frac` (K,) of the way to `target` (K, 3) by the smallest turn."""
-    z = R[:, :, 2]
-    axis = np.cross(z, target)
-    ang = np.arctan2(np.linalg.norm(axis, axis=1), np.einsum("ij,ij->i", z, target))
-    axis = np.where(np.linalg.norm(axis, axis=1, keepdims=True) > 1e-12, axis, [1.0, 0.0, 0.0])
-    return _rotate_about(axis, ang * frac) @ R
-
-
-def _tilt_deg(R: np.ndarray) -> np.ndarray:
-    return np.degrees(np.arccos(np.clip(-R[:, 2, 2], -1, 1)))
 
 
 def _window(rows_bad: np.ndarray, group: np.ndarray, s_mm: np.ndarray, ramp_mm: float):
@@ -326,6 +307,17 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
     unresolved_rows = sorted(int(x) for seg, rows, _ in pending
                              for x in rows[(rows >= seg[0]) & (rows <= seg[1])]
                              if d[x] < limit - 1e-12)
+    # and then row by row, where the stretch's one lean was refused for a row of its fade
+    if unresolved_rows:
+        t_l = time.perf_counter()
+        (r, Rk, quat_k, qk, dk), tried = lessen_rows(
+            np.array(unresolved_rows), traj, group, s_mm, R, q, d, ideal, limit, max_tilt_deg,
+            ik, joint_ok, cell, measure, opts.lessen_passes * len(traj) + opts.lessen_poses)
+        R[r], quat[r], q[r], d[r] = Rk, quat_k, qk, dk
+        moved_lean[r] = True
+        rep.stage_s["lessen"] = time.perf_counter() - t_l
+        rep.stage_s["lessen_poses"] = tried
+        unresolved_rows = [x for x in unresolved_rows if d[x] < limit - 1e-12]
     rep.stage_s["avoid"] = time.perf_counter() - t
     code = traj.unreachable.copy()
     if unresolved_rows:

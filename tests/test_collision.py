@@ -172,6 +172,23 @@ def test_dome_meeting_the_bed_keeps_1_mm_by_per_row_orientations():
     assert np.array_equal(out.branch, traj.branch)
 
 
+def test_dense_dome_meeting_the_bed_keeps_1_mm_row_by_row():
+    """The same dome with its rasters 0.5 mm apart (9,881 rows): every rim stretch needs its own
+    orientations at tilts of 32-40 deg (experiments/dome_rim.py --spacing 0.5); the ones an
+    earlier stretch took, carried round the dome in the slope's frame, find them within the
+    stage's bound of poses: no row under 1 mm, no joint stepping more than 30 deg."""
+    cell = load_cell()
+    tp, nr = cp.dome_on_bed(layers=1, spacing_mm=0.5)
+    traj, _ = plan_orientation(tp, nr, cell, OrientOptions(max_tilt_deg=40))
+    assert len(traj) > 9000
+    opts = PlanOptions(orient=OrientOptions(max_tilt_deg=40),
+                       collision=CollisionOptions(enabled=True, clearance_mm=1.0))
+    out = _plans_clear(cell, traj, opts, 1.0)
+    same = (out.run[1:] == out.run[:-1]) & (out.run[1:] >= 0)
+    assert np.degrees(np.abs(np.diff(out.q_rad, axis=0)))[same].max() <= 30.0 + 1e-6
+    assert np.array_equal(out.branch, traj.branch)
+
+
 def _plans_clear(cell, traj, opts, limit_mm):
     """The stage's plan of traj has no row under limit_mm (measured anew on the plan's poses)."""
     out, rep, _ = _collision_stage(traj, cell, opts)

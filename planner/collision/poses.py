@@ -31,3 +31,14 @@ def spun(R: np.ndarray, spin_rad: np.ndarray) -> np.ndarray:
 
 def tilt_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(-R[:, 2, 2], -1, 1)))
+
+
+def between(Ra: np.ndarray, Rb: np.ndarray, frac: float) -> np.ndarray:
+    """(K, 3, 3) the orientations `frac` of the way from Ra to Rb (K, 3, 3) along the shortest
+    turn (a half turn: about Ra's own x)."""
+    rel = np.swapaxes(Ra, 1, 2) @ Rb
+    w = np.stack([rel[:, 2, 1] - rel[:, 1, 2], rel[:, 0, 2] - rel[:, 2, 0],
+                  rel[:, 1, 0] - rel[:, 0, 1]], axis=1)
+    ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+    axis = np.where(np.linalg.norm(w, axis=1, keepdims=True) > 1e-9, w, [1.0, 0.0, 0.0])
+    return Ra @ rotate_about(axis, ang * frac)

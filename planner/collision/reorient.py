@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..kinematics import branch_of, matrix_to_quat
+from .poses import between
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,7 @@ class ReorientOptions:
     probe_spins_deg: tuple = (0, 90, 180, 270)
     hopeless_mm: float = 3.0
     joint_step_deg: float = 30.0        # largest joint step between neighbours
+    bridge_fractions: tuple = (1 / 3, 2 / 3)   # of the way from a pose to a warm one
 
 
 def _candidates(normal: np.ndarray, max_tilt_deg: float, tilts_deg, azimuths_deg,
@@ -97,33 +99,113 @@ def _clear_states(rows, Rc, keep, traj, q, d, limit_m, ik, joint_ok, cell, measu
     return out, int(idx.size)
 
 
+def local_frames(normal: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) per row: columns the local uphill (the horizontal part of -n), the horizontal
+    across it, world z. An orientation F^T R found on one row, as F' (F^T R) on another, keeps
+    its tilt and its place relative to the slope (the rim of a dome all round)."""
+    u = -normal * [1.0, 1.0, 0.0]
+    flat = np.linalg.norm(u, axis=1) < 1e-6
+    u[flat] = [1.0, 0.0, 0.0]
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross([0.0, 0.0, 1.0], u)
+    return np.stack([u, v, np.broadcast_to([0.0, 0.0, 1.0], u.shape)], axis=-1)
+
+
+def _merge(states, more, rows_at):
+    for k, st in zip(rows_at, more):
+        states[k] = tuple(np.concatenate([x, y]) for x, y in zip(states[k], st))
+
+
 def reorient_stretch(rows: np.ndarray, core: np.ndarray, free_ends: tuple[bool, bool],
                      traj, R: np.ndarray, q: np.ndarray, d: np.ndarray, ideal: np.ndarray,
                      s_mm: np.ndarray, limit_m: float, max_tilt_deg: float, ik, joint_ok, cell,
-                     measure, budget: float, o: ReorientOptions = ReorientOptions()):
+                     measure, budget: float, o: ReorientOptions = ReorientOptions(),
+                     warm: np.ndarray | None = None):
     """One stretch (rows of one run, consecutive; `core` the rows under the limit and between
     them): returns (R (K, 3, 3), quat (K, 4), q (K, 6), d (K,), changed (K,)) for the rows, or None
-    where no sequence clears, and the number of poses measured. A stretch whose grid would
-    measure more than `budget` poses is not searched (None, 0)."""
+    where no sequence clears, and the number of poses measured. `warm`: orientations (P, 3, 3)
+    in the local frame (`local_frames`) that earlier stretches took; they are tried on every
+    row first, and the grids below only on the rows they leave without a clearing pose (all
+    rows if no sequence goes through them). A stretch whose grid would measure more than
+    `budget` poses is not searched (None, 0)."""
     K = len(rows)
-    grid = (len([t for t in o.tilts_deg if t <= max_tilt_deg + 1e-9]) * len(o.azimuths_deg)
+    tried = 0
+    states, done = None, np.zeros(K, bool)     # rows the grids were measured on
+    if warm is not None and len(warm) and K * len(warm) <= budget:
+        Rw = local_frames(traj.normal[rows])[:, None] @ warm[None]
+        Rc = np.concatenate([R[rows][:, None], Rw], axis=1)
+        states, tried = _clear_states(rows, Rc, np.ones(K, bool), traj, q, d, limit_m, ik,
+                                      joint_ok, cell, measure)
+        lost = np.flatnonzero([len(st[0]) == 0 for st in states])
+        got = None if lost.size else _sequence(states, rows, core, free_ends, ideal, s_mm, o)
+        if got is not None:
+            return got, tried
+        # the way from a row's own pose to them: a third and two thirds of each turn (a
+        # stretch's kept end is reached through these)
+        if K * len(warm) * len(o.bridge_fractions) + tried <= budget:
+            P = len(warm)
+            Rb = np.concatenate(
+                [between(np.repeat(R[rows], P, 0), Rw.reshape(-1, 3, 3), f).reshape(K, P, 3, 3)
+                 for f in o.bridge_fractions], axis=1)
+            more, n = _clear_states(rows, Rb, np.zeros(K, bool), traj, q, d, limit_m, ik,
+                                    joint_ok, cell, measure)
+            tried += n
+            _merge(states, more, range(K))
+            lost = np.flatnonzero([len(st[0]) == 0 for st in states])
+            got = None if lost.size else _sequence(states, rows, core, free_ends, ideal, s_mm, o)
+            if got is not None:
+                return got, tried
+        if lost.size and lost.size * _grid_size(o, max_tilt_deg) + tried <= budget:
+            # the grids on the rows the warm poses leave bare (and their neighbours)
+            near = np.abs(np.arange(K)[:, None] - lost[None, :]).min(axis=1) <= o.fine_reach
+            got, states, n = _search(rows, np.flatnonzero(near), core, free_ends, traj, R, q, d,
+                                     ideal, s_mm, limit_m, max_tilt_deg, ik, joint_ok, cell,
+                                     measure, o, states)
+            tried += n
+            done |= near
+            if got is not None:
+                return got, tried
+    # the grids on every row not measured yet, with what is known
+    at = np.flatnonzero(~done)
+    if not at.size or at.size * _grid_size(o, max_tilt_deg) > budget - tried:
+        return None, tried
+    got, _, n = _search(rows, at, core, free_ends, traj, R, q, d, ideal, s_mm, limit_m,
+                        max_tilt_deg, ik, joint_ok, cell, measure, o, states)
+    return got, tried + n
+
+
+def _grid_size(o: ReorientOptions, max_tilt_deg: float) -> int:
+    return (len([t for t in o.tilts_deg if t <= max_tilt_deg + 1e-9]) * len(o.azimuths_deg)
             * len(o.spins_deg))
-    if K * grid > budget:
-        return None, 0
+
+
+def _search(rows, at, core, free_ends, traj, R, q, d, ideal, s_mm, limit_m, max_tilt_deg, ik,
+            joint_ok, cell, measure, o, states):
+    """The grids on rows[at] (states: what is known on every row already, or None), then the
+    sequence; returns (got or None, the states per row, poses measured)."""
+    K = len(rows)
     # a quick look first: a row that no probe brings within `hopeless_mm` of the limit is
     # deep in the part or the bed (a heat sink 7 mm inside a propeller's hub): not searched
-    c_rows = rows[core]
-    probe = _candidates(traj.normal[c_rows], max_tilt_deg, o.probe_tilts_deg,
-                        o.probe_azimuths_deg, o.probe_spins_deg)
-    seen, tried = _clear_states(c_rows, probe, np.zeros(len(c_rows), bool), traj, q, d,
-                                limit_m - o.hopeless_mm * 1e-3, ik, joint_ok, cell, measure)
-    if any(len(st[0]) == 0 for st in seen):
-        return None, tried
-    cand = _candidates(traj.normal[rows], max_tilt_deg, o.tilts_deg, o.azimuths_deg,
+    c_rows = rows[at][core[at]]
+    tried = 0
+    if c_rows.size:
+        probe = _candidates(traj.normal[c_rows], max_tilt_deg, o.probe_tilts_deg,
+                            o.probe_azimuths_deg, o.probe_spins_deg)
+        seen, tried = _clear_states(c_rows, probe, np.zeros(len(c_rows), bool), traj, q, d,
+                                    limit_m - o.hopeless_mm * 1e-3, ik, joint_ok, cell, measure)
+        if any(len(st[0]) == 0 for st in seen):
+            return None, states, tried
+    cand = _candidates(traj.normal[rows[at]], max_tilt_deg, o.tilts_deg, o.azimuths_deg,
                        o.spins_deg)
-    Rc = np.concatenate([R[rows][:, None], cand], axis=1)          # state 0: keep the pose
-    states, n = _clear_states(rows, Rc, np.ones(K, bool), traj, q, d, limit_m, ik, joint_ok,
-                              cell, measure)
+    if states is None:      # state 0: keep the pose
+        Rc = np.concatenate([R[rows][:, None], cand], axis=1)
+        states, n = _clear_states(rows, Rc, np.ones(K, bool), traj, q, d, limit_m, ik, joint_ok,
+                                  cell, measure)
+    else:
+        states = list(states)
+        more, n = _clear_states(rows[at], cand, np.zeros(len(at), bool), traj, q, d, limit_m,
+                                ik, joint_ok, cell, measure)
+        _merge(states, more, at)
     tried += n
     # rows the grid does not clear: a finer grid near the cone's edge, where the rim clears
     lost = np.flatnonzero([len(st[0]) == 0 for st in states])
@@ -136,15 +218,21 @@ def reorient_stretch(rows: np.ndarray, core: np.ndarray, free_ends: tuple[bool, 
         more, n = _clear_states(rows[lost], fine, np.zeros(lost.size, bool), traj, q, d, limit_m,
                                 ik, joint_ok, cell, measure)
         tried += n
-        for k, st in zip(lost, more):
-            states[k] = tuple(np.concatenate([x, y]) for x, y in zip(states[k], st))
+        _merge(states, more, lost)
+    return _sequence(states, rows, core, free_ends, ideal, s_mm, o), states, tried
+
+
+def _sequence(states, rows, core, free_ends, ideal, s_mm, o: ReorientOptions):
+    """The DP over the clearing states of every row: (R, quat, q, d, changed) or None."""
+    K = len(rows)
+    states = list(states)
     # the stretch's ends keep their pose unless a run ends there
     for k, free in ((0, free_ends[0]), (K - 1, free_ends[1])):
         if not free and not core[k]:
             own = states[k][4]
             states[k] = tuple(x[own] for x in states[k])
     if any(len(st[0]) == 0 for st in states):
-        return None, tried
+        return None
     dev = [np.degrees(np.arccos(np.clip(st[0][:, :, 2] @ ideal[r], -1.0, 1.0)))
            for st, r in zip(states, rows)]
     # the sequence's pairwise tables stay small: per row the states nearest the ideal axis and
@@ -170,10 +258,10 @@ def reorient_stretch(rows: np.ndarray, core: np.ndarray, free_ends: tuple[bool, 
         back.append(arg)
         cost = total[arg, np.arange(len(b[0]))] + dev[k]
         if not np.isfinite(cost).any():
-            return None, tried
+            return None
     pick = np.zeros(K, np.int64)
     pick[-1] = int(np.argmin(cost))
     for k in range(K - 1, 0, -1):
         pick[k - 1] = back[k - 1][pick[k]]
     out = [np.stack([st[f][j] for st, j in zip(states, pick)]) for f in range(5)]
-    return (out[0], out[1], out[2], out[3], ~out[4]), tried
+    return out[0], out[1], out[2], out[3], ~out[4]

@@ -20,7 +20,7 @@ from .grid import BeadGrid, build_grid
 from .poses import rotate_about as _rotate_about, tilt_deg as _tilt_deg, toward as _toward
 from .part import bead_samples
 from .lessen import lessen as lessen_rows
-from .reorient import reorient_stretch
+from .reorient import local_frames, reorient_stretch
 from .shapes import without_tip
 
 LESSEN_MM = 0.1     # what no orientation clears is still moved where it comes this much less close
@@ -45,6 +45,7 @@ class CollisionOptions:
     reorient_poses: int = 400_000       # poses the per-row reorientation measures <= this
     reorient_passes: float = 4.0        # + this x rows
     aim_tilts_deg: tuple = (20, 25, 30, 35, 40)     # axes tried anywhere in the cone, last
+    warm_states: int = 192              # orientations of earlier stretches tried first
     lessen_poses: int = 400_000         # poses the row-by-row lessening measures <= this
     lessen_passes: float = 4.0          # + this x rows
     aim_azimuths_deg: tuple = (0, 30, -30, 60, -60, 90, -90, 120, -120, 180)
@@ -171,6 +172,17 @@ def _path_mm(traj: Trajectory, group: np.ndarray) -> np.ndarray:
     return s - s[first]
 
 
+def _pool(new: np.ndarray, old: np.ndarray, size: int) -> np.ndarray:
+    """The newest `size` distinct orientations of new then old (distinct: entries differing by
+    more than about 2 deg)."""
+    both = np.concatenate([new, old])
+    if not len(both):
+        return both
+    _, first = np.unique(np.round(both.reshape(len(both), 9) / 0.035).astype(np.int64), axis=0,
+                         return_index=True)
+    return both[np.sort(first)[:size]]
+
+
 def _window(rows_bad: np.ndarray, group: np.ndarray, s_mm: np.ndarray, ramp_mm: float):
     """Segments of consecutive bad rows in one group, merged where their ramps meet: per segment
     (first, last) bad row and the fade weight of every row of the group near it."""
@@ -279,6 +291,9 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
     # with a budget of its own (the dome meeting the bed measures about 250,000 poses here)
     budget = [opts.reorient_passes * len(traj) + opts.reorient_poses]
     left = []
+    # what earlier stretches took, in the local frame of the slope: tried first on the next
+    # (the rim of a dome clears at much the same tilt and spin all round)
+    warm = np.zeros((0, 3, 3))
     for seg, rows, w in pending:
         free = (rows[0] == 0 or group[rows[0] - 1] != group[rows[0]],
                 rows[-1] == len(traj) - 1 or group[rows[-1] + 1] != group[rows[-1]])
@@ -286,13 +301,15 @@ def check_and_avoid(traj: Trajectory, cell, opts: CollisionOptions, ik, max_tilt
         if budget[0] > 0:
             got, tried = reorient_stretch(rows, (rows >= seg[0]) & (rows <= seg[1]), free, traj,
                                           R, q, d, ideal, s_mm, limit, max_tilt_deg, ik,
-                                          joint_ok, cell, measure, budget[0])
+                                          joint_ok, cell, measure, budget[0], warm=warm)
             budget[0] -= tried
         if got is None:
             left.append((seg, rows, w))
             continue
         Rk, qk_quat, qk, dk, changed = got
         r = rows[changed]
+        F = local_frames(traj.normal[r])
+        warm = _pool(np.swapaxes(F, 1, 2) @ Rk[changed], warm, opts.warm_states)
         R[r], quat[r], q[r], d[r] = Rk[changed], qk_quat[changed], qk[changed], dk[changed]
         moved_lean[r] = True
     pending = left

@@ -86,7 +86,9 @@ def build_grid(beads: Beads, cell_mm: tuple = (3.0, 3.0, 0.5)) -> BeadGrid:
     ijk = np.minimum(np.floor((beads.xyz_m - lo) / g).astype(np.int64), dims - 1)
     cell = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
     C = int(np.prod(dims))
-    order = np.lexsort((beads.row, cell))
+    # balls come in row order (bead_samples): a stable sort by cell keeps it inside each cell
+    order = (np.argsort(cell, kind="stable") if np.all(np.diff(beads.row) >= 0)
+             else np.lexsort((beads.row, cell)))
     cell = cell[order]
     xyz, rad, row = beads.xyz_m[order], beads.radius_m[order], beads.row[order]
     start = np.zeros(C + 1, np.int64)

@@ -129,11 +129,17 @@ def link_clearance(cell, q_rad: np.ndarray, tool=None, cap_m: float = CAP_M
         bc = wrist_cut(a, b, r)
         at = np.einsum("nji,nlj->nli", R, a - t[:, None])
         bt = np.einsum("nji,nlj->nli", R, bc - t[:, None])
+        spheres = [prim.bounding_sphere() for prim in prims]
+        # one sphere round the whole tool first: most poses keep the arm far from all of it
+        c_all = np.mean([c for c, _ in spheres], axis=0)
+        rho_all = max(float(np.linalg.norm(c - c_all)) + rho for c, rho in spheres)
         for link in (k for k, (name, *_) in enumerate(LINKS) if name in TOOL_LINKS):
+            near = np.flatnonzero(_point_segment(c_all, at[:, link], bt[:, link]) - rho_all
+                                  - r[link] < d[:, link])
             for s_idx, prim in enumerate(prims):
-                c, rho = prim.bounding_sphere()
-                rows = np.flatnonzero(_point_segment(c, at[:, link], bt[:, link]) - rho
-                                      - r[link] < d[:, link])
+                c, rho = spheres[s_idx]
+                rows = near[_point_segment(c, at[near, link], bt[near, link]) - rho
+                            - r[link] < d[near, link]]
                 if rows.size == 0:
                     continue
                 dt = _segment_min(lambda x: signed_distance(prim, (x - prim.position_m)

@@ -33,7 +33,7 @@ class LessenOptions:
     gain_mm: float = 0.1                            # a row gains when it comes this much less close
     reach_mm: float = 8.0                           # rows this far (path) from one that gains
     turn_deg_per_mm: float = 15.0
-    turn_free_deg: float = 5.0
+    turn_free_deg: float = 10.0         # contact is worse than an abrupt turn: twice reorient.py's
     joint_step_deg: float = 30.0
     contact_weight: float = 1e4                     # per row in contact (clearance < 0)
     short_weight_per_mm: float = 100.0              # per mm under the limit

@@ -30,8 +30,12 @@ from planner.pipeline import PlanOptions, _collision_stage  # noqa: E402
 def analytic_parts():
     import collision_parts as cp
     return {"dome meeting the bed (80 mm, R 50)": cp.dome_on_bed(layers=1),
+            "dense dome meeting the bed (0.5 mm rasters)": cp.dome_on_bed(layers=1,
+                                                                          spacing_mm=0.5),
             "bowl (r 30, R 45)": cp.bowl(layers=1),
-            "wall beside a 35 deg slope": cp.wall_beside_slope(height=20.0, layers=1)}
+            "wall beside a 35 deg slope": cp.wall_beside_slope(height=20.0, layers=1),
+            "channel beside a post": cp.channel_beside_post(channel_mm=12.0, post_x=28.0,
+                                                            end_x=36.0)}
 
 
 def run(name, tp, nr, cell, clearance_mm):

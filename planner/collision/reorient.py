@@ -8,7 +8,9 @@ the stretch, the stretch's ends kept unchanged unless a run ends there).
 
 On the dome whose rim meets the bed this is what is needed: the rim rows clear only at tilts of
 28-40 deg with an axis each row picks for itself (experiments/dome_rim.py), which one change faded
-over 8 mm cannot give.
+over 8 mm cannot give. The orientations earlier stretches took, in the local frame of the slope,
+are tried first (with the way to them from each row's own pose); the grids only where those
+leave a row bare: on a dome with rasters 0.5 mm apart that is 9-25 poses a row instead of 3,900.
 """
 from __future__ import annotations
 

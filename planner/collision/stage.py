@@ -3,7 +3,8 @@ so far and the bed, and avoidance where it is under `--clearance`: first another
 tool axis, then the axis leaned back toward vertical or toward the normal inside the tilt cone;
 each change fades in and out along the run so the joints move smoothly; where no single change
 clears a stretch, each row takes its own orientation (reorient.py). Rows nothing clears are
-marked REACH_COLLISION (the plan is infeasible, exit 3) with what would touch what.
+marked REACH_COLLISION (the plan is infeasible, exit 3) with what would touch what, in the
+least close plan the fallbacks give (upright or toward the ideal axis, row by row: lessen.py).
 """
 from __future__ import annotations
 

@@ -408,16 +408,24 @@ def joint_frames(robot: Robot, q) -> np.ndarray:
         links = robot._cache["chain"] = (chain(robot), tool0_placement(robot))
     joints, flange = links
     n = q.shape[0]
-    out = np.empty((n, 7, 4, 4))
-    T = np.broadcast_to(np.eye(4), (n, 4, 4))
+    out = np.zeros((n, 7, 4, 4))
+    out[:, :, 3, 3] = 1.0
+    R = np.broadcast_to(np.eye(3), (n, 3, 3))
+    p = np.zeros((n, 3))
+
+    def times(A, B):        # (n, 3, 3) @ (3, 3) as one product (a batched matmul is slower)
+        return (A.reshape(-1, 3) @ B).reshape(A.shape)
     for i, (M, axis) in enumerate(joints):
-        J = np.zeros((n, 4, 4))
-        J[:, :3, :3] = _rot(axis, q[:, i])
-        J[:, 3, 3] = 1.0
-        J[:, :3, 3] = 0.0
-        T = (T @ M) @ J
-        out[:, i] = T
-    out[:, 6] = T @ flange
+        p = p + R @ M[:3, 3]
+        R = times(R, M[:3, :3])
+        # R Rot(axis, q) = R + sin q (R K) + (1 - cos q) (R K^2), K the axis' cross matrix
+        x, y, z = axis
+        K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        c, s_ = np.cos(q[:, i])[:, None, None], np.sin(q[:, i])[:, None, None]
+        R = R + s_ * times(R, K) + (1.0 - c) * times(R, K @ K)
+        out[:, i, :3, :3], out[:, i, :3, 3] = R, p
+    out[:, 6, :3, :3] = times(R, flange[:3, :3])
+    out[:, 6, :3, 3] = p + R @ flange[:3, 3]
     return out
 
 

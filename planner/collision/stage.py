@@ -29,7 +29,7 @@ LESSEN_MM = 0.1     # what no orientation clears is still moved where it comes t
 
 @dataclass(frozen=True)
 class CollisionOptions:
-    # on by default (README "Collision-aware printing": about 6 us per point on a 100k-point
+    # on by default (README "Collision-aware printing": about 9-11 us per point on a 100k-point
     # part); `nps plan --no-collision` turns it off
     enabled: bool = True
     clearance_mm: float = 1.0           # smallest allowed distance tool to part / bed (0: contact ok)

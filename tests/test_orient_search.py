@@ -134,6 +134,20 @@ def test_repair_on_knots_matches_the_full_solve(cell, saddle_plan, monkeypatch):
     assert np.degrees(np.abs(knots[hole] - full[hole])).max() < 10.0
 
 
+def test_knot_step_rule_measures_each_step_against_its_own_interval():
+    """A joint turning 1 rad per point up to a knot and standing still after it moves as its
+    knots do: no step is too fast (the last step before a knot belongs to the interval it ends,
+    not to the still one after it). A swing between two still knots is too fast."""
+    from planner.orient.repair import steps_too_fast
+    knots = np.array([0, 4, 8])
+    q = np.zeros((9, 6))
+    q[:5, 0] = np.arange(5.0)
+    q[5:, 0] = 4.0
+    assert not steps_too_fast(q, knots).any()
+    q[6, 3] = 0.5                                  # J4 swings out and back between still knots
+    assert np.flatnonzero(steps_too_fast(q, knots)).tolist() == [5, 6]
+
+
 def _ring_around_base(cell, radius_mm=1000.0, z_mm=300.0, step_mm=5.0):
     """One flat closed run circling the robot's base: every point is reachable alone, but J1
     cannot turn a full circle within its limits in one continuous motion."""

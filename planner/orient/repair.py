@@ -37,7 +37,7 @@ class RefineWeights:
     joint_step: float = 0.05   # |dq|^2 per step (rad^2)
 
 
-SIZES = (8, 16, 32, 64, 128, 256, 512, 1024)   # NLPs are built for these window lengths only
+SIZES = (8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024)   # window lengths built
 
 
 class WindowSolver:
@@ -226,6 +226,7 @@ _KNOT_SHARE = 0.6       # windows whose knots are more than this share of the po
 _KNOT_INSET_RAD = np.radians(1.0)   # knots solved this far inside the margins
 _STEP_GAIN = 2.5        # a densified joint step may be this many times its knot interval's mean
 _STEP_SLACK_RAD = np.radians(2.0)   # ... plus this (a joint reversing inside an interval moves more)
+_KNOT_ROUNDS = 3        # knot solves of a window, each with the failing intervals at every point
 
 
 def _knots(ds_mm: np.ndarray, stride: int) -> np.ndarray:
@@ -235,6 +236,17 @@ def _knots(ds_mm: np.ndarray, stride: int) -> np.ndarray:
     m = len(ds_mm)
     long_ = np.flatnonzero(ds_mm > _KNOT_STEP_MM)
     return np.unique(np.concatenate((np.arange(0, m, stride), [m - 1], long_, long_ - 1)))
+
+
+def steps_too_fast(q: np.ndarray, knots: np.ndarray) -> np.ndarray:
+    """(m-1,) bool: steps i -> i+1 of joints densified from knots where a joint moves more than
+    _STEP_GAIN times the mean per-point motion of the knot interval holding the step, plus
+    _STEP_SLACK_RAD (IK between knots can swing the wrist where the knots do not)."""
+    per_point = np.abs(np.diff(q[knots], axis=0)) / np.diff(knots)[:, None]
+    seg = np.clip(np.searchsorted(knots, np.arange(len(q) - 1), side="right") - 1,
+                  0, len(knots) - 2)
+    with np.errstate(invalid="ignore"):
+        return (np.abs(np.diff(q, axis=0)) > _STEP_GAIN * per_point[seg] + _STEP_SLACK_RAD).any(axis=1)
 
 
 def densify(robot, tcp: np.ndarray, q_knot: np.ndarray, knots: np.ndarray, s_mm: np.ndarray,
@@ -323,57 +335,85 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
         ds_w[0] = 0.0
         tried[a:b] = True
 
-        def accept(qn: np.ndarray, knots: np.ndarray | None = None) -> bool:
-            """A pose-exact result inside the tilt cone where no margin got worse than before
-            (and, densified from knots, no joint moving much faster between two points than
-            the knots move it per point on average: IK between knots can swing the wrist)."""
-            if not np.isfinite(qn).all():
-                return False
+        def faults(qn: np.ndarray, knots: np.ndarray | None = None) -> np.ndarray:
+            """Points of a candidate that fail a check: joints missing, pose not exact, axis
+            outside the cone, a margin worse than before (where it was not already negative),
+            or, densified from knots, either end of a step where a joint moves much faster than
+            the knots move it per point on average (IK between knots can swing the wrist)."""
+            bad = ~np.isfinite(qn).all(axis=1)
+            if bad.all():
+                return bad
             if knots is not None:
-                per_point = np.abs(np.diff(qn[knots], axis=0)) / np.diff(knots)[:, None]
-                seg = np.clip(np.searchsorted(knots, np.arange(1, len(qn)), side="right") - 1,
-                              0, len(knots) - 2)
-                if np.any(np.abs(np.diff(qn, axis=0)) > _STEP_GAIN * per_point[seg] + _STEP_SLACK_RAD):
-                    return False
-            new_sl = slack_deg(qn, lim)
-            Tn = kin.fk(robot, qn) @ tail_tcp
-            pos_err = np.linalg.norm(Tn[:, :3, 3] - p_base[a:b], axis=1).max()
-            tilt_ok = np.all(Tn[:, :3, 2] @ down >= cos_t - 1e-9)
-            if not (pos_err < 1e-6 and tilt_ok and np.all(new_sl >= np.minimum(sl[a:b], 0.0))):
-                return False
+                fast = steps_too_fast(qn, knots)
+                bad[:-1] |= fast
+                bad[1:] |= fast
+            ok = ~bad
+            Tn = kin.fk(robot, qn[ok]) @ tail_tcp
+            pos_err = np.linalg.norm(Tn[:, :3, 3] - p_base[a:b][ok], axis=1)
+            tilt_ok = Tn[:, :3, 2] @ down >= cos_t - 1e-9
+            new_sl = slack_deg(qn[ok], lim)
+            bad[ok] = ~((pos_err < 1e-6) & tilt_ok & (new_sl >= np.minimum(sl[a:b][ok], 0.0)))
+            return bad
+
+        def commit(qn: np.ndarray) -> None:
             q[a:b] = qn
-            sl[a:b] = new_sl
+            sl[a:b] = slack_deg(qn, lim)
             repaired[a:b] = True
             counts.windows_fixed += 1
-            return True
 
         m = b - a
         kn = _knots(ds_w, budget.stride) if budget.stride > 1 and level == 0 else None
         if kn is not None and m >= _KNOT_MIN and kn.size <= _KNOT_SHARE * m:
             # the motion is smooth over a few points: the NLP on the knots and IK between them
-            # costs a stride-th of the full solve; the full solve only where that fails
+            # costs a stride-th of the full solve. Where the points between fail a check, their
+            # knot intervals are solved at every point and the knots solved again from there;
+            # the full solve only where that still fails or stops being cheaper
             s_w = np.cumsum(ds_w)
-            ds_k = np.concatenate(([0.0], np.diff(s_w[kn])))
-            counts.windows += 1
             # the knots a little inside the limits: between two knots on a bound the joints
             # bow past it by up to a few tenths of a degree
             lo_k, hi_k = lower + _KNOT_INSET_RAD, upper - _KNOT_INSET_RAD
             q_in = np.clip(qa[kn], lo_k, hi_k)
-            if pin_first:
-                q_in[0] = qa[0]
-            if pin_last:
-                q_in[-1] = qa[m - 1]
-            qk, ok, status = solver.solve(q_in, p_base[a:b][kn], z_base[a:b][kn], ds_k, down,
-                                          cos_t + 1e-12, np.minimum(lo_k, hi_k), hi_k,
-                                          pin_first, pin_last, max_iter=iters)
-            if ok and accept(densify(robot, tail_tcp, qk, kn, s_w, p_base[a:b]), kn):
+            fixed = False
+            for _ in range(_KNOT_ROUNDS):
+                if pin_first:
+                    q_in[0] = qa[0]
+                if pin_last:
+                    q_in[-1] = qa[m - 1]
+                ds_k = np.concatenate(([0.0], np.diff(s_w[kn])))
+                counts.windows += 1
+                qk, ok, status = solver.solve(q_in, p_base[a:b][kn], z_base[a:b][kn], ds_k,
+                                              down, cos_t + 1e-12, np.minimum(lo_k, hi_k), hi_k,
+                                              pin_first, pin_last, max_iter=iters)
+                if not ok:
+                    break
+                qd = densify(robot, tail_tcp, qk, kn, s_w, p_base[a:b])
+                bad = faults(qd, kn)
+                if not bad.any():
+                    commit(qd)
+                    fixed = True
+                    break
+                j = np.unique(np.clip(np.searchsorted(kn, np.flatnonzero(bad), side="right") - 1,
+                                      0, kn.size - 2))
+                span = np.zeros(m + 1, int)
+                np.add.at(span, kn[j], 1)
+                np.add.at(span, kn[j + 1] + 1, -1)
+                more = np.union1d(kn, np.flatnonzero(np.cumsum(span[:-1]) > 0))
+                if more.size == kn.size or more.size > _KNOT_SHARE * m:
+                    break
+                # warm start: the solved knots where they were, the densified joints between
+                qd = np.where(np.isfinite(qd).all(axis=1)[:, None], qd, qa)
+                qd[kn] = qk
+                kn = more
+                q_in = np.clip(qd[kn], lo_k, hi_k)
+            if fixed:
                 continue
             counts.windows_failed += 1
         counts.windows += 1
         qn, ok, status = solver.solve(qa, p_base[a:b], z_base[a:b], ds_w, down, cos_t + 1e-12,
                               lower, upper, pin_first, pin_last,
                               max_iter=iters)
-        if ok and accept(qn):
+        if ok and not faults(qn).any():
+            commit(qn)
             continue
         counts.windows_failed += 1
         if level < budget.grow:

@@ -20,7 +20,10 @@ a little inside the limits; the points between take the TCP orientation slerped 
 knots at their own position, by IK on the knots' branch (`densify`). That costs about a quarter
 of the full solve, and is kept only where every point passes the same checks as a full solve
 (pose exact, inside the cone and the limits) and no joint moves much faster between two points
-than its knots move it; otherwise the window is solved at every point.
+than its knots move it. Where some points fail, every point of their knot intervals becomes a
+knot and the knots are solved again from the last solution (up to _KNOT_ROUNDS times); the
+window is solved at every point only when that still fails or the knots grow past _KNOT_SHARE
+of it.
 """
 from __future__ import annotations
 

@@ -137,15 +137,23 @@ def test_repair_on_knots_matches_the_full_solve(cell, saddle_plan, monkeypatch):
 def test_knot_step_rule_measures_each_step_against_its_own_interval():
     """A joint turning 1 rad per point up to a knot and standing still after it moves as its
     knots do: no step is too fast (the last step before a knot belongs to the interval it ends,
-    not to the still one after it). A swing between two still knots is too fast."""
+    not to the still one after it). A swing between two still knots is too fast. Over an
+    interval with one long step the joints may move on that step what the knots move."""
     from planner.orient.repair import steps_too_fast
     knots = np.array([0, 4, 8])
+    s_mm = np.arange(9.0)
     q = np.zeros((9, 6))
     q[:5, 0] = np.arange(5.0)
     q[5:, 0] = 4.0
-    assert not steps_too_fast(q, knots).any()
+    assert not steps_too_fast(q, knots, s_mm).any()
     q[6, 3] = 0.5                                  # J4 swings out and back between still knots
-    assert np.flatnonzero(steps_too_fast(q, knots)).tolist() == [5, 6]
+    assert np.flatnonzero(steps_too_fast(q, knots, s_mm)).tolist() == [5, 6]
+    s_long = np.array([0.0, 0.5, 1.0, 31.0, 31.5])   # steps of 0.5, 0.5, 30, 0.5 mm
+    q = np.zeros((5, 6))
+    q[3:, 0] = 1.0                                 # J1 moves on the long step only
+    assert not steps_too_fast(q, np.array([0, 4]), s_long).any()
+    q[1:, 0] = 1.0                                 # ... or all of it on a short one
+    assert steps_too_fast(q, np.array([0, 4]), s_long).tolist() == [True, False, False, False]
 
 
 def _ring_around_base(cell, radius_mm=1000.0, z_mm=300.0, step_mm=5.0):

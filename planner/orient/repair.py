@@ -241,15 +241,22 @@ def _knots(ds_mm: np.ndarray, stride: int) -> np.ndarray:
     return np.unique(np.concatenate((np.arange(0, m, stride), [m - 1], long_, long_ - 1)))
 
 
-def steps_too_fast(q: np.ndarray, knots: np.ndarray) -> np.ndarray:
+def steps_too_fast(q: np.ndarray, knots: np.ndarray, s_mm: np.ndarray) -> np.ndarray:
     """(m-1,) bool: steps i -> i+1 of joints densified from knots where a joint moves more than
-    _STEP_GAIN times the mean per-point motion of the knot interval holding the step, plus
-    _STEP_SLACK_RAD (IK between knots can swing the wrist where the knots do not)."""
-    per_point = np.abs(np.diff(q[knots], axis=0)) / np.diff(knots)[:, None]
+    _STEP_GAIN times its share of the knot interval's motion, plus _STEP_SLACK_RAD (IK between
+    knots can swing the wrist where the knots do not). The share is by arc length, as the
+    orientation is slerped (a long step of an interval moves the joints most); by point count
+    where the interval has no length."""
     seg = np.clip(np.searchsorted(knots, np.arange(len(q) - 1), side="right") - 1,
                   0, len(knots) - 2)
+    move = np.abs(np.diff(q[knots], axis=0))[seg]                    # (m-1, 6)
+    span = (s_mm[knots[1:]] - s_mm[knots[:-1]])[seg]
+    count = np.diff(knots)[seg]
+    ds = np.diff(s_mm)
+    share = np.where(span > 1e-9, ds / np.where(span > 1e-9, span, 1.0), 1.0 / count)
     with np.errstate(invalid="ignore"):
-        return (np.abs(np.diff(q, axis=0)) > _STEP_GAIN * per_point[seg] + _STEP_SLACK_RAD).any(axis=1)
+        return (np.abs(np.diff(q, axis=0)) > _STEP_GAIN * move * share[:, None]
+                + _STEP_SLACK_RAD).any(axis=1)
 
 
 def densify(robot, tcp: np.ndarray, q_knot: np.ndarray, knots: np.ndarray, s_mm: np.ndarray,
@@ -336,6 +343,7 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
             continue
         ds_w = ds[a:b].copy()
         ds_w[0] = 0.0
+        s_w = np.cumsum(ds_w)
         tried[a:b] = True
 
         def faults(qn: np.ndarray, knots: np.ndarray | None = None) -> np.ndarray:
@@ -347,7 +355,7 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
             if bad.all():
                 return bad
             if knots is not None:
-                fast = steps_too_fast(qn, knots)
+                fast = steps_too_fast(qn, knots, s_w)
                 bad[:-1] |= fast
                 bad[1:] |= fast
             ok = ~bad
@@ -371,7 +379,6 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
             # costs a stride-th of the full solve. Where the points between fail a check, their
             # knot intervals are solved at every point and the knots solved again from there;
             # the full solve only where that still fails or stops being cheaper
-            s_w = np.cumsum(ds_w)
             # the knots a little inside the limits: between two knots on a bound the joints
             # bow past it by up to a few tenths of a degree
             lo_k, hi_k = lower + _KNOT_INSET_RAD, upper - _KNOT_INSET_RAD

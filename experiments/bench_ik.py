@@ -1,6 +1,6 @@
 """Benchmark: closed-form OPW IK of 1M tool0 poses, all 8 branches (target: <= 3 s).
 
-    /work/venv/bin/python experiments/bench_ik.py [N] [ROBOT]
+    python experiments/bench_ik.py [N] [ROBOT]
 Prints wall and CPU time of fk, ik and ik_in_limits (best of `repeat` runs: the machine is shared,
 so the best run is the one least disturbed) and the round-trip error on the solved poses.
 """

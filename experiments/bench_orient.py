@@ -1,6 +1,6 @@
 """Orientation + IK speed: 100k and 1M points on a dome-topped part, optimiser method.
 
-Run: /work/venv/bin/python experiments/bench_orient.py [--cell NAME]
+Run: python experiments/bench_orient.py [--cell NAME]
 Prints seconds per stage, microseconds per point and the 1M / 100k per-point ratio.
 """
 from __future__ import annotations

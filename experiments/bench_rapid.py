@@ -1,6 +1,6 @@
 """Time the RAPID writer on a synthetic million-point trajectory (and read a sample back).
 
-    /work/venv/bin/python experiments/bench_rapid.py [--points 1000000] [--max-lines 20000]
+    python experiments/bench_rapid.py [--points 1000000] [--max-lines 20000]
 
 Prints seconds (wall clock, and CPU time of this process in brackets: on a shared machine the
 wall clock also counts other jobs) for the reduction, for rendering and for writing per extruder

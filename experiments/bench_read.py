@@ -1,6 +1,6 @@
 """Time read_gcode on a big synthetic Slic3r-style file (default ~1M extrusion lines).
 
-    /work/venv/bin/python experiments/bench_read.py [--moves 1000000] [--repeat 3] [--keep FILE]
+    python experiments/bench_read.py [--moves 1000000] [--repeat 3] [--keep FILE]
 
 The file imitates the non-planar Slic3r fork's verbose output: `; move to next layer (N)`, a
 retract / travel / unretract between loops, absolute E with G92 E0 resets, Z on every G1 and a

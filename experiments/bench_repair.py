@@ -2,7 +2,7 @@
 reach, so that a large share of its points leave the fast path (axis, spin, branch) below a joint
 or wrist margin and go to the CasADi/IPOPT repair.
 
-Run: python experiments/bench_repair.py [--sizes 100000] [--place -1375] [--search]
+Run: python experiments/bench_repair.py [--sizes 100000] [--place -1375] [--search] [--collision]
 
 Per size, in one fresh process each (so the NLPs are built inside the measured time): the G-code
 is generated (not timed), then `plan_gcode` (read, normals, orientation, timing; no RAPID) is
@@ -12,7 +12,9 @@ markdown row per size with the points, that share, what the repair tried / fixed
 failed windows, the orientation and whole-plan seconds, microseconds per point, the exit the CLI
 would give, and the load average (the machine is shared: wall seconds under load mean little).
 The issue's bar: >= 30 % of 100k points need the repair, the whole plan <= 30 s, and the per-point
-cost at 1M at most 1.3 x that at 100k.
+cost at 1M at most 1.3 x that at 100k. The collision stage is off unless --collision: the dome at
+the edge of the reach meets the reference hot end at its first layers (exit 3 whatever the
+orientation does), and the stage's own cost is measured by bench_collision.py.
 """
 from __future__ import annotations
 
@@ -29,7 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PARTS = {100_000: (70.0, 4), 1_000_000: (150.0, 9)}     # as bench_scaling: side mm, top layers
 
 
-def child(size: int, place_mm: float, search: bool) -> dict:
+def child(size: int, place_mm: float, search: bool, collision: bool) -> dict:
+    from planner.collision import CollisionOptions
     from planner.orient import OrientOptions, plan_orientation
     from planner.pipeline import PlanOptions, plan_gcode
     from planner.synth import make_part
@@ -41,7 +44,8 @@ def child(size: int, place_mm: float, search: bool) -> dict:
         path.write_text(part.gcode)
         place = f"{place_mm:g},0"
         opts = PlanOptions(robot="irb1200", rapid=False,
-                           orient=OrientOptions(place=place, search=search))
+                           orient=OrientOptions(place=place, search=search),
+                           collision=CollisionOptions(enabled=collision))
         w0, c0 = time.perf_counter(), time.process_time()
         res = plan_gcode(str(path), opts)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
@@ -62,10 +66,11 @@ def main() -> None:
     ap.add_argument("--sizes", default="100000")
     ap.add_argument("--place", type=float, default=-1375.0, help="part centre x in the wobj, mm")
     ap.add_argument("--search", action="store_true", help="also run the search after the repair")
+    ap.add_argument("--collision", action="store_true", help="plan with the collision stage")
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child is not None:
-        print(json.dumps(child(a.child, a.place, a.search)))
+        print(json.dumps(child(a.child, a.place, a.search, a.collision)))
         return
     print("| target | points | need the repair | tried / fixed | windows (failed) | left | "
           "orientation s | plan s (CPU s) | us/point | exit | load |")
@@ -74,6 +79,7 @@ def main() -> None:
     for size in (int(s) for s in a.sizes.split(",")):
         cmd = [sys.executable, __file__, "--child", str(size), "--place", str(a.place)]
         cmd += ["--search"] if a.search else []
+        cmd += ["--collision"] if a.collision else []
         r = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True,
                                       cwd=ROOT).stdout.strip().splitlines()[-1])
         rows.append(r)

@@ -1,7 +1,7 @@
 """End-to-end scaling: `plan_gcode` + `write_outputs` on synthetic non-planar parts of about 10k,
 100k and 1M extrusion points.
 
-Run: /work/venv/bin/python experiments/bench_scaling.py [--sizes 10000,100000,1000000]
+Run: python experiments/bench_scaling.py [--sizes 10000,100000,1000000]
      [--profile auto|always|never] [--json experiments/scaling.json] [--md experiments/scaling.md]
 
 The parts are planner.synth spherical caps on a square (perimeters + raster infill, planar base

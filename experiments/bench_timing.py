@@ -5,7 +5,7 @@ ten runs per layer, joints from a smooth polar stand-in for the robot (no kinema
 Prints the load average, seconds (best of 3 runs, sizes interleaved), microseconds per point, the
 ratio of per-point costs 1M / 100k, and the share of the travel timing (Cartesian paths, IK, one
 ruckig profile per leg) with its leg count and planned travel time.
-Usage: /work/venv/bin/python experiments/bench_timing.py [--toppra]
+Usage: python experiments/bench_timing.py [--toppra]
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Normal accuracy on the analytic parts: the seed's method against ours, as a markdown table.
 
-    /work/venv/bin/python experiments/normals_accuracy.py [--size 40] [--noise 0 0.02]
+    python experiments/normals_accuracy.py [--size 40] [--noise 0 0.02]
 
 Angle error (deg) against the exact normals, on the non-planar layers only; "interior" = points
 more than 1 mm inside the outline, "outline" = within 1 mm of it (outer edge, hole edge, U mouth).

@@ -2,7 +2,7 @@
 (one spin per run), a RoboDK-like discrete spin sweep (+-180 deg in 20 deg steps, first
 reachable), and the optimiser. Prints a markdown table.
 
-Run: /work/venv/bin/python experiments/orient_baselines.py [--cell NAME] [--tool NAME] [--no-data]
+Run: python experiments/orient_baselines.py [--cell NAME] [--tool NAME] [--no-data]
 Parts: analytic dome / saddle / wing (tests/orient_parts.py) and, where ../shared/data is present,
 the fork's non-planar dome_box and wing and the public wing test (normals from planner.normals).
 """

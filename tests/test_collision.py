@@ -157,30 +157,17 @@ def test_dome_meeting_the_bed_plans_without_touching_it(dome):
     _plans_clear(cell, traj, opts, 0.0)
 
 
-def test_dome_meeting_the_bed_keeps_1_mm_by_per_row_orientations():
-    """The issue's dome (80 mm, R 50, 40 deg cone): its rim rows clear 1 mm only at tilts of
-    28-40 deg, each row at its own axis (experiments/dome_rim.py); the plan finds such a
-    sequence, within the cone, on the runs' IK branches, no joint stepping more than 30 deg."""
+@pytest.mark.parametrize("spacing_mm", [4.0, 0.5])
+def test_dome_meeting_the_bed_keeps_1_mm_by_per_row_orientations(spacing_mm):
+    """The issue's dome (80 mm, R 50, 40 deg cone), its rasters 4 mm apart and 0.5 mm (9,881
+    rows): its rim rows clear 1 mm only at tilts of 28-40 deg, each row at its own axis
+    (experiments/dome_rim.py); the plan finds such a sequence, within the cone, on the runs' IK
+    branches, no joint stepping more than 30 deg. On the dense dome the orientations an earlier
+    stretch took, carried round in the slope's frame, keep that within the stage's pose bound."""
     cell = load_cell()
-    tp, nr = cp.dome_on_bed(layers=1)
+    tp, nr = cp.dome_on_bed(layers=1, spacing_mm=spacing_mm)
     traj, _ = plan_orientation(tp, nr, cell, OrientOptions(max_tilt_deg=40))
-    opts = PlanOptions(orient=OrientOptions(max_tilt_deg=40),
-                       collision=CollisionOptions(enabled=True, clearance_mm=1.0))
-    out = _plans_clear(cell, traj, opts, 1.0)
-    same = (out.run[1:] == out.run[:-1]) & (out.run[1:] >= 0)
-    assert np.degrees(np.abs(np.diff(out.q_rad, axis=0)))[same].max() <= 30.0 + 1e-6
-    assert np.array_equal(out.branch, traj.branch)
-
-
-def test_dense_dome_meeting_the_bed_keeps_1_mm_row_by_row():
-    """The same dome with its rasters 0.5 mm apart (9,881 rows): every rim stretch needs its own
-    orientations at tilts of 32-40 deg (experiments/dome_rim.py --spacing 0.5); the ones an
-    earlier stretch took, carried round the dome in the slope's frame, find them within the
-    stage's bound of poses: no row under 1 mm, no joint stepping more than 30 deg."""
-    cell = load_cell()
-    tp, nr = cp.dome_on_bed(layers=1, spacing_mm=0.5)
-    traj, _ = plan_orientation(tp, nr, cell, OrientOptions(max_tilt_deg=40))
-    assert len(traj) > 9000
+    assert len(traj) > (9000 if spacing_mm < 1 else 1500)
     opts = PlanOptions(orient=OrientOptions(max_tilt_deg=40),
                        collision=CollisionOptions(enabled=True, clearance_mm=1.0))
     out = _plans_clear(cell, traj, opts, 1.0)

@@ -19,9 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..kinematics import branch_of, matrix_to_quat
-from .poses import spun, tilt_deg, toward
-from .reorient import _turn_deg
+from .poses import spun, toward
+from .reorient import _turn_deg, measure_states
 
 
 @dataclass(frozen=True)
@@ -61,32 +60,6 @@ def _states(R0: np.ndarray, ideal: np.ndarray, o: LessenOptions, probe: bool):
     return np.stack(out, axis=1), np.stack(same, axis=1)
 
 
-def _measure(rows, Rc, skip, own, traj, q, ik, joint_ok, cell, max_tilt_deg, measure):
-    """Per row and state (K, M): quat, q, clearance (-inf where the pose is not allowed: no IK
-    on the run's branch within the margins, or out of the cone, or `skip`); state 0 is the
-    row's own pose where `own`. Also the poses measured."""
-    K, M = Rc.shape[:2]
-    flat = Rc.reshape(-1, 3, 3)
-    quat = matrix_to_quat(flat)
-    rr = np.repeat(rows, M)
-    mine = np.zeros((K, M), bool)
-    mine[:, 0] = own
-    mine = mine.ravel()
-    qn = np.full((K * M, q.shape[1]), np.nan)
-    qn[mine] = q[rr[mine]]
-    new = ~mine & ~skip.ravel()
-    qn[new] = ik(traj.xyz_m[rr[new]], quat[new], q[rr[new]])
-    ok = np.isfinite(qn).all(axis=1) & new
-    ok[ok] &= tilt_deg(flat[ok]) <= max_tilt_deg + 1e-6
-    ok[ok] &= joint_ok(qn[ok])
-    ok[ok] &= branch_of(cell.robot, qn[ok]) == traj.branch[rr[ok]]
-    c = np.full(K * M, -np.inf)
-    idx = np.flatnonzero(ok)
-    if idx.size:
-        c[idx] = measure(rr[idx], traj.xyz_m[rr[idx]], quat[idx]).distance_m
-    return (quat.reshape(K, M, 4), qn.reshape(K, M, -1), c.reshape(K, M)), int(idx.size)
-
-
 def _windows(gain_rows: np.ndarray, group: np.ndarray, s_mm: np.ndarray, reach_mm: float):
     """Runs of consecutive rows of one group within reach_mm of path of a row that gains, or
     next to it."""
@@ -123,7 +96,7 @@ def lessen(bad: np.ndarray, traj, group: np.ndarray, s_mm: np.ndarray, R: np.nda
     # a quick look: which rows would come less close leaned the whole way
     bad = bad[:max(int(budget // (2 * len(o.probe_spins_deg))), 0)]
     probe, skip = _states(R[bad], ideal[bad], o, probe=True)
-    (_, _, cp), tried = _measure(bad, probe, skip, np.zeros(len(bad), bool), traj, q, ik,
+    (_, _, cp), tried = measure_states(bad, probe, skip, np.zeros(len(bad), bool), traj, q, ik,
                                  joint_ok, cell, max_tilt_deg, measure)
     best = cp.max(axis=1)
     gain = best >= np.minimum(d[bad] + o.gain_mm * 1e-3, limit_m) - 1e-12
@@ -144,7 +117,7 @@ def lessen(bad: np.ndarray, traj, group: np.ndarray, s_mm: np.ndarray, R: np.nda
     keep.sort(key=lambda w: int(w[0]))
     rows = np.concatenate(keep)
     Rc, skip = _states(R[rows], ideal[rows], o, probe=False)
-    (quat, qn, c), n = _measure(rows, Rc, skip, np.ones(len(rows), bool), traj, q, ik, joint_ok,
+    (quat, qn, c), n = measure_states(rows, Rc, skip, np.ones(len(rows), bool), traj, q, ik, joint_ok,
                                 cell, max_tilt_deg, measure)
     tried += n
     c[:, 0] = d[rows]

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..kinematics import branch_of, matrix_to_quat
-from .poses import between
+from .poses import between, tilt_deg
 
 
 @dataclass(frozen=True)
@@ -70,35 +70,54 @@ def _turn_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
 
 
+def measure_states(rows, Rc, skip, own, traj, q, ik, joint_ok, cell, max_tilt_deg, measure):
+    """Candidate orientations Rc (K, M, 3, 3) per row measured: per row and state (K, M) quat,
+    q, clearance (-inf where the pose is not allowed: no IK on the run's branch within the
+    margins, or out of the cone, or `skip`; and for state 0 where `own`, the row's own pose,
+    which is not measured). Also the poses measured."""
+    K, M = Rc.shape[:2]
+    flat = Rc.reshape(-1, 3, 3)
+    quat = matrix_to_quat(flat)
+    rr = np.repeat(rows, M)
+    mine = np.zeros((K, M), bool)
+    mine[:, 0] = own
+    mine = mine.ravel()
+    qn = np.full((K * M, q.shape[1]), np.nan)
+    qn[mine] = q[rr[mine]]
+    new = ~mine & ~skip.ravel()
+    qn[new] = ik(traj.xyz_m[rr[new]], quat[new], q[rr[new]])
+    ok = np.isfinite(qn).all(axis=1) & new
+    ok[ok] &= tilt_deg(flat[ok]) <= max_tilt_deg + 1e-6
+    ok[ok] &= joint_ok(qn[ok])
+    ok[ok] &= branch_of(cell.robot, qn[ok]) == traj.branch[rr[ok]]
+    c = np.full(K * M, -np.inf)
+    idx = np.flatnonzero(ok)
+    if idx.size:
+        c[idx] = measure(rr[idx], traj.xyz_m[rr[idx]], quat[idx]).distance_m
+    return (quat.reshape(K, M, 4), qn.reshape(K, M, -1), c.reshape(K, M)), int(idx.size)
+
+
+
 def _clear_states(rows, Rc, keep, traj, q, d, limit_m, ik, joint_ok, cell, measure):
     """Of candidate orientations Rc (K, M, 3, 3) per row (state 0 the row's own pose where
     `keep`), the ones on the run's branch within the margins that clear the limit: per row
-    (R, quat, q, clearance) of those, and the poses measured."""
+    (R, quat, q, clearance, own) of those, and the poses measured."""
     K, M = Rc.shape[:2]
-    flatR = Rc.reshape(-1, 3, 3)
-    quat = matrix_to_quat(flatR)
-    rr = np.repeat(rows, M)
+    (quat, qn, c), n = measure_states(rows, Rc, np.zeros((K, M), bool), keep, traj, q, ik,
+                                      joint_ok, cell, np.inf, measure)
+    flatR, quat, qn, c = Rc.reshape(-1, 3, 3), quat.reshape(K * M, 4), qn.reshape(K * M, -1), \
+        c.ravel()
     own = np.zeros((K, M), bool)
     own[:, 0] = keep
     own = own.ravel()
-    qn = np.full((K * M, q.shape[1]), np.nan)
-    qn[own] = q[rr[own]]
-    qn[~own] = ik(traj.xyz_m[rr[~own]], quat[~own], q[rr[~own]])
-    ok = np.isfinite(qn).all(axis=1)
-    ok[ok & ~own] &= joint_ok(qn[ok & ~own])
-    idx = np.flatnonzero(ok & ~own)
-    ok[idx] &= branch_of(cell.robot, qn[idx]) == traj.branch[rr[idx]]
-    c = np.full(K * M, -np.inf)
-    c[own] = d[rr[own]]
-    idx = np.flatnonzero(ok & ~own)
-    if idx.size:
-        c[idx] = measure(rr[idx], traj.xyz_m[rr[idx]], quat[idx]).distance_m
+    c[own] = d[np.repeat(rows, M)[own]]
+    ok = np.isfinite(c) & np.isfinite(qn).all(axis=1)
     good = (ok & (c >= limit_m - 1e-12)).reshape(K, M)
     out = []
     for k in range(K):
         j = k * M + np.flatnonzero(good[k])
         out.append((flatR[j], quat[j], qn[j], c[j], own[j]))
-    return out, int(idx.size)
+    return out, n
 
 
 def local_frames(normal: np.ndarray) -> np.ndarray:

@@ -409,6 +409,10 @@ def _add_plan(sub) -> None:
                         "(default 0.02)")
     d.add_argument("--orient-tol", type=float, default=0.2, metavar="DEG",
                    help="... and whose tool orientation stays this close (default 0.2)")
+    d.add_argument("--rate-tol", type=float, default=0.01, metavar="FRACTION",
+                   help="... and whose filament per mm and feed stay within this fraction "
+                        "(default 0.01); looser: fewer, longer moves, the bead's width follows "
+                        "the G-code less closely")
     d.add_argument("--min-move-ms", type=float, default=20.0, metavar="MS",
                    help="no move shorter than this at its feed, except at a run end (default 20)")
     d.add_argument("--no-reduce", action="store_true", help="keep every G-code point as a target")
@@ -449,7 +453,8 @@ def plan_options(args):
     from .reduce import ReduceOptions
     return PlanOptions(
         reduce=ReduceOptions(path_tol_mm=args.path_tol, orient_tol_deg=args.orient_tol,
-                             min_move_ms=args.min_move_ms, enabled=not args.no_reduce),
+                             rate_tol=args.rate_tol, min_move_ms=args.min_move_ms,
+                             enabled=not args.no_reduce),
         collision=CollisionOptions(enabled=args.collision, clearance_mm=args.clearance),
         orient=OrientOptions(max_tilt_deg=args.max_tilt, joint_margin_deg=args.joint_margin,
                              wrist_margin_deg=args.wrist_margin, smooth_mm=args.smooth,

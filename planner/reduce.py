@@ -55,7 +55,7 @@ class ReduceOptions:
 
     def validate(self) -> None:
         for name, flag in (("path_tol_mm", "--path-tol"), ("orient_tol_deg", "--orient-tol"),
-                           ("rate_tol", "rate tolerance"), ("min_move_ms", "--min-move-ms")):
+                           ("rate_tol", "--rate-tol"), ("min_move_ms", "--min-move-ms")):
             v = getattr(self, name)
             if not 0 <= v < np.inf:
                 raise InputError(f"{flag} must be a number >= 0, not {v}")

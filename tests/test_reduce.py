@@ -2,9 +2,12 @@
 no move shorter than the minimum."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from planner.errors import InputError
 from planner.reduce import ReduceOptions, move_rate_stats, reduce_points
 from planner.trajectory import Trajectory
 
@@ -307,3 +310,24 @@ def test_travel_samples_turn_no_more_than_the_wrist_in_the_shortest_move():
     assert travel.travel_step_deg == pytest.approx(max(3.0, wrist * 0.02))
     _, off = timing_setup(cell, PlanOptions(reduce=ReduceOptions(enabled=False)))
     assert off.travel_step_deg == 3.0 and off.min_move_s == 0.0
+
+
+def test_a_looser_rate_tolerance_merges_across_rate_changes_it_allows():
+    """Filament per mm alternating by 3 % every 1 mm (an S4 / Open5x bead): at the default 1 %
+    every change is a target; `--rate-tol 0.05` merges the line into one move, with the
+    filament exact and every segment within 5 % of its move's rate."""
+    from planner.cli import build_parser, plan_options
+    x = np.linspace(0, 0.02, 201)
+    line = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    e = np.where((np.arange(x.size) // 10) % 2 == 1, 33.0 * 1.03, 33.0)
+    tr = _traj([line], e_rates=[e])
+    tight, rep_t = reduce_points(tr, ReduceOptions(min_move_ms=0))
+    assert len(tight) >= 20
+    args = build_parser().parse_args(["plan", "x.gcode", "--rate-tol", "0.05"])
+    opts = plan_options(args).reduce
+    assert opts.rate_tol == 0.05
+    loose, rep = reduce_points(tr, replace(opts, min_move_ms=0))
+    assert len(loose) == 2 and 0.01 < rep.max_rate_dev <= 0.05
+    assert np.allclose(_filament(loose), _filament(tr), rtol=1e-12)
+    with pytest.raises(InputError, match="--rate-tol"):
+        ReduceOptions(rate_tol=-0.1).validate()

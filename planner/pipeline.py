@@ -25,7 +25,7 @@ from .normals import NormalOptions, Normals, estimate_normals
 from .orient import OrientOptions, OrientReport, plan_orientation
 from .progress import Progress
 from .reduce import ReduceOptions, ReduceReport, reduce_points
-from .retract import ActionReport, add_standstill_actions, stand_rows
+from .retract import ActionReport, add_standstill_actions, primes_as_standstill, stand_rows
 from .timing import TimingLimits, TimingReport, TravelSpec, time_trajectory
 from .toolpath import Toolpath
 from .trajectory import Trajectory
@@ -264,6 +264,7 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
     full = traj
     if orep.unreachable_count == 0:
         t = time.perf_counter()
+        traj, _ = primes_as_standstill(traj, tp)     # primes written as nanometre moves
         stand = dwell.standing_seconds(tp, traj)     # G4 dwells: where the robot stands
         traj = dwell.split_runs(traj, stand)
         traj, reduction = reduce_points(traj, opts.reduce, fk=lambda q: tcp_fk(cell, q))

@@ -17,6 +17,14 @@ resolution), with `e_rate_mm_s` the filament rate (< 0 retract). Its time is in 
 the cycle time. A row that does not move (`standing_rows`) is what the RAPID writer turns into
 a wait at standstill with the extruder action, not a move.
 
+Some files write a prime as an extruding move of a few nanometres from the run's start point
+(the S4 sample: 1.8 mm of filament over 7 nm, its machine axes turning about the standing tip).
+`prime_moves` finds them: an extruding move at a run's start shorter than `PRIME_MOVE_MM` with
+more than `PRIME_E_PER_MM` of filament per mm of its length (no bead is that: 100 mm of
+filament over 1 mm of path is a blob). Their filament counts as the gap's prime (at
+`default_mm_s`: their F is the axes' speed, not the filament's), and `primes_as_standstill`
+makes their rows start points, before any later stage sees them as a bead.
+
 A standstill needs the robot to stop: travels the G-code retracts or primes on are never
 chained (flown through without a stop) by the timing stage (`stand_rows`, given to it as
 `TravelSpec.stand_rows`). An action that still finds the robot moving is counted as skipped.
@@ -34,6 +42,8 @@ DEFAULT_RETRACT_MM_S = 40.0    # filament speed of a retract / prime whose G-cod
 FIRMWARE_RETRACT_MM = 1.0      # a G10's length (the firmware's setting, not in the file)
 _MOVE_EPS_MM = 1e-6            # a G-code row shorter than this does not move (as the reader)
 _REST_M_S = 1e-6               # planned TCP speed below this: the robot stands
+PRIME_MOVE_MM = 1e-3           # an extruding move at a run's start shorter than this ...
+PRIME_E_PER_MM = 100.0         # ... with more filament per mm of its length is a prime
 
 
 @dataclass(frozen=True)
@@ -51,17 +61,41 @@ class ActionReport:
         return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
 
 
+def _move_lengths(tp: Toolpath) -> np.ndarray:
+    d = np.zeros(len(tp))
+    d[1:] = np.linalg.norm(np.diff(np.asarray(tp.xyz_mm, float), axis=0), axis=1)
+    return d
+
+
+def prime_moves(tp: Toolpath) -> np.ndarray:
+    """(N,) Toolpath rows that are primes written as extruding moves: the leading rows of an
+    extruding stretch (every row before them in it one too) shorter than PRIME_MOVE_MM, with
+    more than PRIME_E_PER_MM filament per mm of their length."""
+    ext = np.asarray(tp.extrude, bool)
+    e = np.asarray(tp.e_mm, float)
+    d = _move_lengths(tp)
+    cand = ext & (d < PRIME_MOVE_MM) & (e > PRIME_E_PER_MM * d) & (e > 0)
+    # leading: no extruding row that is not a candidate between the stretch's start and it
+    bad = np.cumsum(ext & ~cand)
+    bad_before = np.concatenate(([0], bad[:-1]))          # such rows before row i
+    stretch_start = ext & ~np.concatenate(([False], ext[:-1]))
+    start = np.maximum.accumulate(np.where(stretch_start, np.arange(len(tp)), 0))
+    return cand & (bad == bad_before[start])
+
+
 def _gap_sums(tp: Toolpath, default_mm_s: float, firmware_mm: float):
     """A function of Toolpath rows a < b (arrays; a may be -1) that gives the filament pulled
     back, its time, the filament pushed forward and its time, between the end of row a and the
-    end of row b: the non-extruding moves a+1..b and the firmware retractions after rows a..b."""
+    end of row b: the non-extruding moves a+1..b (primes written as moves among them) and the
+    firmware retractions after rows a..b."""
     e = np.asarray(tp.e_mm, float)
-    ext = np.asarray(tp.extrude, bool)
-    d = np.zeros(len(tp))
-    d[1:] = np.linalg.norm(np.diff(np.asarray(tp.xyz_mm, float), axis=0), axis=1)
+    primes = prime_moves(tp)
+    ext = np.asarray(tp.extrude, bool) & ~primes
+    d = _move_lengths(tp)
     feed = np.asarray(tp.feed_mm_s, float)
-    # an E-only move's F is the filament speed; a wipe's F is its XY speed
-    speed = np.where((d < _MOVE_EPS_MM) & (feed > 0), feed, default_mm_s)
+    # an E-only move's F is the filament speed; a wipe's F is its XY speed, and so is a prime
+    # move's (its machine axes move)
+    speed = np.where((d < _MOVE_EPS_MM) & (feed > 0) & ~primes, feed, default_mm_s)
     back = np.where(~ext & (e < 0), -e, 0.0)
     fwd = np.where(~ext & (e > 0), e, 0.0)
     rows = [np.cumsum(x) for x in (back, back / speed, fwd, fwd / speed)]
@@ -104,7 +138,7 @@ def gcode_actions(traj: Trajectory, tp: Toolpath, default_mm_s: float = DEFAULT_
     M = len(traj)
     window = _gap_sums(tp, default_mm_s, firmware_mm)
     src = np.asarray(traj.source_row, np.int64)
-    ext_rows = np.flatnonzero(np.asarray(tp.extrude, bool))
+    ext_rows = np.flatnonzero(np.asarray(tp.extrude, bool) & ~prime_moves(tp))
     n = len(tp)
     retract = np.zeros(M)
     retract_s = np.zeros(M)
@@ -127,6 +161,35 @@ def gcode_actions(traj: Trajectory, tp: Toolpath, default_mm_s: float = DEFAULT_
     retract = np.where(retract > tiny, retract, 0.0)
     prime = np.where(prime > tiny, prime, 0.0)
     return retract, np.where(retract > 0, retract_s, 0.0), prime, np.where(prime > 0, prime_s, 0.0)
+
+
+def primes_as_standstill(traj: Trajectory, tp: Toolpath) -> tuple[Trajectory, int]:
+    """The orient stage's trajectory with the rows of primes written as moves (`prime_moves`)
+    made start points: not extruding, run -1; of a start point and such a row next to each
+    other (under PRIME_MOVE_MM apart) only the later stays, so each run keeps one start point,
+    the last before its bead. Their filament is the gap's prime (`gcode_actions`). Returns it
+    and the number of rows made start points."""
+    src = np.asarray(traj.source_row, np.int64)
+    primes = prime_moves(tp)
+    conv = np.asarray(traj.extrude, bool) & (src >= 0) & primes[np.maximum(src, 0)]
+    n = int(conv.sum())
+    if n == 0:
+        return traj, 0
+    ext = np.asarray(traj.extrude, bool) & ~conv
+    run = np.where(conv, -1, np.asarray(traj.run)).astype(np.asarray(traj.run).dtype)
+    xyz = np.asarray(traj.xyz_m, float)
+    gap = np.linalg.norm(np.diff(xyz, axis=0), axis=1) < PRIME_MOVE_MM * 1e-3
+    drop = np.zeros(len(traj), bool)
+    drop[:-1] = ~ext[:-1] & ~ext[1:] & (conv[:-1] | conv[1:]) & gap
+    keep = ~drop
+    fields = {}
+    for name in ("xyz_m", "quat_wxyz", "normal", "tilt_deg", "q_rad", "layer", "feed_m_s",
+                 "source_row", "branch", "unreachable"):
+        fields[name] = np.asarray(getattr(traj, name))[keep]
+    fields["extrude"] = ext[keep]
+    fields["run"] = run[keep]
+    fields["e_per_m"] = np.where(conv, 0.0, np.asarray(traj.e_per_m, float))[keep]
+    return replace(traj, **fields), n
 
 
 def stand_rows(traj: Trajectory, tp: Toolpath) -> np.ndarray:

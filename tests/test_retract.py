@@ -99,3 +99,65 @@ def test_actions_are_standing_rows_whose_time_shifts_the_clock():
     moving = Trajectory(**{**traj.__dict__, "v_m_s": np.full(len(traj), 0.01)})
     _, rep2, _ = add_standstill_actions(moving, tp, 40.0, firmware_mm=0.8)
     assert rep2.retracts == rep2.primes == 0 and rep2.skipped == 4
+
+
+PRIME_MOVES = """G21
+G90
+M83
+G1 X0 Y0 Z0.3 F6000
+G1 X0.00001 E1.8 F20000 ; a prime written as a 10 nm move
+G1 X10 E0.4 F1200
+G1 X10.0001 E0.004 ; a 0.1 um step inside the bead: a bead's filament, no prime
+G1 X20 E0.4
+G1 E-2 F2400
+G1 X20 Y10 F6000
+G1 X20.00001 Y10 E1.9 F20000 ; a run of nothing but a prime ...
+G1 X20.00002 Y10 F20000 ; ... and the bead's start point next to it
+G1 X30 Y10 E0.4 F1200
+"""
+
+
+def test_primes_written_as_nanometre_moves_become_standstill_primes():
+    """The S4 sample writes its primes as extruding moves of a few nm from the run's start
+    point: they are primes at the start point, not beads."""
+    from planner.retract import PRIME_MOVE_MM, prime_moves, primes_as_standstill
+    tp = parse_gcode_text(PRIME_MOVES)
+    rows = np.flatnonzero(prime_moves(tp))
+    assert np.round(tp.e_mm[rows], 6).tolist() == [1.8, 1.9]
+    traj = _trajectory(tp)
+    out, n = primes_as_standstill(traj, tp)
+    assert n == 2
+    seg = np.r_[np.inf, np.linalg.norm(np.diff(out.xyz_m, axis=0), axis=1)]
+    # no extruding move at a run's start shorter than the threshold; every run keeps one
+    # start point, the last row before its bead
+    starts = np.flatnonzero(out.extrude[1:] & ~out.extrude[:-1]) + 1
+    assert np.all(seg[starts] * 1e3 >= PRIME_MOVE_MM)
+    assert not np.any(~out.extrude[:-1] & ~out.extrude[1:])
+    assert len(out) == len(traj) - 3          # two start points and a prime-only run
+    # the bead's own 0.1 um step stays a bead
+    assert np.any(out.extrude & (seg * 1e3 < 1e-3 + 1e-9) & (seg > 0))
+    retract, _, prime, prime_s = gcode_actions(out, tp, default_mm_s=40.0)
+    x = np.round(out.xyz_m[:, :2] * 1e3, 4)
+    fwd = {tuple(x[i]): (round(float(prime[i]), 9), round(float(prime_s[i]), 9))
+           for i in np.flatnonzero(prime)}
+    # each prime at its run's start point, timed at the default filament speed (F20000 is the
+    # machine axes' speed)
+    assert fwd == {(0.0, 0.0): (1.8, 1.8 / 40), (20.0, 10.0): (1.9, 1.9 / 40)}
+    assert np.round(retract[retract > 0], 9).tolist() == [2.0]
+
+
+def test_a_plan_primes_at_standstill_where_the_file_primes_with_a_nanometre_move(tmp_path):
+    from planner.pipeline import PlanOptions, plan_gcode
+    from planner.retract import standing_rows
+    f = tmp_path / "nano_primes.gcode"
+    f.write_text(PRIME_MOVES.replace("Z0.3", "Z0.3\nG1 X0 Y0 Z0.3 F6000").replace(
+        "X0 Y0 Z0.3 F6000\nG1 X0 Y0", "X-5 Y0 Z0.3 F6000\nG1 X0 Y0"))
+    res = plan_gcode(f, PlanOptions())
+    act = res.actions
+    assert act.primes == 2 and round(act.prime_mm, 9) == 3.7 == round(act.gcode_prime_mm, 9)
+    tr = res.trajectory
+    seg = np.r_[np.inf, np.linalg.norm(np.diff(tr.xyz_m, axis=0), axis=1)]
+    # no bead starts with a sub-micrometre move; the primes are waits where the robot stands
+    assert not np.any(tr.extrude & (seg < 1e-6) & ~np.r_[False, tr.extrude[:-1]])
+    wait = standing_rows(tr) & (np.asarray(tr.e_rate_mm_s) > 0)
+    assert np.round(np.diff(tr.t_s)[wait[1:]], 6).tolist() == [0.045, 0.048]

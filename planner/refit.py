@@ -38,6 +38,12 @@ _STEP_TRIES = 4       # polylines tried one move more at a time before the bisec
 _PIECE_MOVES = 8      # chains are fit in pieces of about this many moves
 _NEIGHBOUR_MOVES = 3  # a chain takes a neighbouring move up to this many shortest moves long
 _CHORD_MARGIN = 1.01  # arc steps this much longer than the shortest move: a chord is shorter
+_CENTRE_ITERS = 6     # vertex moves towards the middle of the points' band
+_CENTRE_GAIN = 0.7    # ... each this share of the way (neighbouring vertices pull together)
+_CENTRE_REACH = 0.95  # ... up to this share of the path tolerance from the path
+_IK_STEPS = 2         # Newton steps to the joints of a vertex off the path
+_IK_DQ = 1e-6         # rad, joint step of the difference Jacobian
+_IK_DAMP = 1e-12      # damped least squares (m^2, rad^2)
 
 
 @dataclass(frozen=True)
@@ -156,9 +162,40 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
     lo = n0 - 1
     hi = np.minimum(n_cur + 1, np.ceil(cost_old / min_s - 1e-9).astype(np.int64))
     trial = n0.copy()
-    done_n = np.zeros(A.size, np.int64)
+    # of every stretch the accepted polyline that takes the least time: its record, its time
+    best_rec = np.full(A.size, -1)
+    best_cost = cost_old * (1.0 - 1e-9)
+    n_of = np.zeros(A.size, np.int64)
     dev_path, dev_ori = np.zeros(A.size), np.zeros(A.size)
     recs = []
+
+    def take(act, n, res):
+        cost = np.bincount(res["mv_owner"], minlength=act.size,
+                           weights=np.maximum(min_s, res["chord"] / fmin[act][res["mv_owner"]]))
+        ok = ((res["path"] <= path_tol_m) & (res["ori"] <= orient_tol_rad)
+              & (res["rate"] <= rate_tol) & res["src_ok"] & (cost < cost_old[act] * (1.0 - 1e-9)))
+        better = ok & (cost < best_cost[act])
+        if better.any():
+            b = act[better]
+            best_rec[b], best_cost[b], n_of[b] = len(recs), cost[better], n[better]
+            dev_path[b], dev_ori[b] = res["path"][better], res["ori"][better]
+            recs.append((act, n, res))
+        return ok
+
+    # the chord fit with vertices off the path (planner/chord_fit.py), then equal steps
+    fit = pending & (n_cur >= 2)
+    for first_mode in (0, 2):
+        if not fit.any():
+            break
+        act = np.flatnonzero(fit)
+        n, g, xyz = _chord_fit(p, cs, ia[act], ib[act], path_tol_m, orient_tol_rad, rate_tol,
+                               e_resolution, first_mode)
+        held = n > 0
+        if held.any():
+            act, n = act[held], n[held]
+            res = _polyline(p, q_all, fk, cs, ia[act], ib[act], n, g, xyz, slerp, _axis_angle,
+                            e_resolution, 0.0)
+            take(act, n, res)
     it = 0
     while True:
         act = np.flatnonzero(pending & (hi - lo > 1))
@@ -166,11 +203,8 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
             break
         n = trial[act]
         res = _try(p, q_all, fk, cs, ia[act], ib[act], base[act], lam[act], n, slerp,
-                   _axis_angle, e_resolution)
-        cost = np.bincount(res["mv_owner"], minlength=act.size,
-                           weights=np.maximum(min_s, res["chord"] / fmin[act][res["mv_owner"]]))
-        ok = ((res["path"] <= path_tol_m) & (res["ori"] <= orient_tol_rad)
-              & (res["rate"] <= rate_tol) & res["src_ok"] & (cost < cost_old[act] * (1.0 - 1e-9)))
+                   _axis_angle, e_resolution, path_tol_m)
+        ok = take(act, n, res)
         hi[act[ok]] = n[ok]
         lo[act[~ok]] = n[~ok]
         # a few more moves at a time first (equal steps fit a curve of one radius at once,
@@ -178,18 +212,13 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
         step = lo[act] + 1 if it < _STEP_TRIES else (lo[act] + hi[act]) // 2
         trial[act] = np.where(ok, (lo[act] + hi[act]) // 2, step)
         it += 1
-        if ok.any():
-            done_n[act[ok]] = n[ok]
-            dev_path[act[ok]], dev_ori[act[ok]] = res["path"][ok], res["ori"][ok]
-            recs.append((act, n, ok, res))
-    acc = np.flatnonzero(done_n > 0)
+    acc = np.flatnonzero(best_rec >= 0)
     if acc.size == 0:
         return Refit.empty()
-    # of every stretch the last polyline accepted (the fewest moves found)
     parts = {key: [] for key in ("q", "xyz", "quat", "row0", "frac", "src")}
     e_parts, e_owner, p_owner = [], [], []
-    for act, n, ok, res in recs:
-        final = ok & (done_n[act] == n)
+    for k, (act, n, res) in enumerate(recs):
+        final = best_rec[act] == k
         pts_owner = res["pts_owner"]
         sel = final[pts_owner]
         for key in parts:
@@ -203,9 +232,30 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
     eo = np.concatenate(e_owner)
     e_order = np.argsort(eo, kind="stable")
     cat = {key: np.concatenate(v)[order] for key, v in parts.items()}
-    return Refit(A[acc], B[acc], done_n[acc], np.concatenate(e_parts)[e_order], fmin[acc],
+    return Refit(A[acc], B[acc], n_of[acc], np.concatenate(e_parts)[e_order], fmin[acc],
                  cat["q"], cat["xyz"], cat["quat"], cat["row0"], cat["frac"], cat["src"],
                  float(dev_path[acc].max()), float(dev_ori[acc].max()))
+
+
+def _chord_fit(p, cs, ia, ib, path_tol_m, orient_tol_rad, rate_tol, e_resolution,
+               first_mode: int):
+    """The off-path chord fit of every stretch (planner/chord_fit.py): moves per stretch (0
+    where no fit held) and the arc positions and positions of the inner vertices of those
+    that held, stretch by stretch."""
+    from .chord_fit import fit_chains
+    cap = 2 * (ib - ia)                       # a vertex every half segment at most
+    off = np.cumsum(cap) - cap
+    out_s = np.zeros(int(cap.sum()))
+    out_xyz = np.zeros((out_s.size, 3))
+    count = np.zeros(ia.size, np.int64)
+    fit_chains(p.xyz, p.quat, cs, p.seg, p.cum_e, p.e_per_m, ia.astype(np.int64),
+               ib.astype(np.int64), off.astype(np.int64), path_tol_m, orient_tol_rad, rate_tol,
+               p.short_m, e_resolution, _CENTRE_REACH * path_tol_m, first_mode, out_s, out_xyz,
+               count)
+    held = count >= 0
+    owner, j, _ = ragged(np.where(held, count, 0))
+    pos = off[owner] + j
+    return np.where(held, count + 1, 0), out_s[pos], out_xyz[pos]
 
 
 def _spans(a: np.ndarray, b: np.ndarray):
@@ -213,74 +263,112 @@ def _spans(a: np.ndarray, b: np.ndarray):
     return spans(a, b)
 
 
-def _try(p, q_all, fk, cs, ia, ib, base, lam, n, slerp, axis_angle, e_resolution) -> dict:
-    """One candidate polyline per stretch (n equal arc steps): its deviations and targets."""
-    # inner targets: arc position, the original segment they lie on, joints, pose
-    owner, j, pt_start = ragged(n - 1)
+def _try(p, q_all, fk, cs, ia, ib, base, lam, n, slerp, axis_angle, e_resolution,
+         path_tol_m: float, off_path: bool = True) -> dict:
+    """One candidate polyline per stretch: n moves between arc breakpoints at equal steps, its
+    inner vertices moved off the path into the middle of the points' band (`off_path`)."""
+    owner, j, _ = ragged(n - 1)
     g = base[owner] + lam[owner] * (j + 1) / n[owner]
+    return _polyline(p, q_all, fk, cs, ia, ib, n, g, None, slerp, axis_angle, e_resolution,
+                     path_tol_m if off_path else 0.0)
+
+
+def _polyline(p, q_all, fk, cs, ia, ib, n, g, xyz_want, slerp, axis_angle, e_resolution,
+              centre_reach_m: float) -> dict:
+    """A candidate polyline per stretch (original rows ia -> ib, n moves) with its inner
+    vertices at arc positions g along the original path (n - 1 each, increasing), placed at
+    xyz_want (off the path, from the chord fit), or on the path and, with centre_reach_m > 0,
+    moved into the middle of the points' band: its targets (joints whose forward kinematics is
+    the vertex, the tool orientation interpolated there), deviations and filament."""
+    owner, j, pt_start = ragged(n - 1)
     r1 = np.clip(np.searchsorted(cs, g, side="left"), ia[owner] + 1, ib[owner])
     r0 = r1 - 1
     frac = np.clip((g - cs[r0]) / np.maximum(p.seg[r1], 1e-30), 0.0, 1.0)
     q = q_all[r0] + frac[:, None] * (q_all[r1] - q_all[r0])
-    if q.shape[0]:
-        xyz, quat = (np.asarray(v, float) for v in fk(q))
-    else:
-        xyz, quat = np.zeros((0, 3)), np.zeros((0, 4))
-    quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-    lin = p.xyz[r0] + frac[:, None] * (p.xyz[r1] - p.xyz[r0])
-    own_path = np.linalg.norm(xyz - lin, axis=1)
-    own_ori = axis_angle(quat, slerp(p.quat[r0], p.quat[r1], frac))
-    # source rows: the segment's start where that is inside the stretch, else its end; strictly
-    # increasing and inside the stretch, so no two rows share one
-    src = np.where(r0 > ia[owner], r0, r1)
+    quat_want = slerp(p.quat[r0], p.quat[r1], frac) if q.shape[0] else np.zeros((0, 4))
+    on_path = p.xyz[r0] + frac[:, None] * (p.xyz[r1] - p.xyz[r0])
+    # source rows: the original row nearest in arc, then each at least one after the one
+    # before (two vertices may lie on one segment); strictly increasing and inside the
+    # stretch, so no two rows share one
+    near = np.where(frac < 0.5, r0, r1)
+    near = np.maximum(near, ia[owner] + 1)
+    key = near - j                       # strictly increasing <=> near - j nondecreasing
+    lift = np.zeros(key.size, np.int64)
+    if key.size:
+        # running maximum of key within each stretch (stretches in order, so shifted apart)
+        span = 4 * q_all.shape[0] + 4
+        run_max = np.maximum.accumulate(key + owner * span) - owner * span
+        lift = run_max - key
+    src = near + lift
     src_bad = src >= ib[owner]
-    src_bad[1:] |= (src[1:] <= src[:-1]) & (owner[1:] == owner[:-1])
     # vertices of every candidate polyline: start, inner targets, end
     v_owner, v_j, v_start = ragged(n + 1)
     V = np.empty((v_owner.size, 3))
     Q = np.empty((v_owner.size, 4))
     C = np.empty(v_owner.size)
+    G = np.empty(v_owner.size)
     first, last = v_start, v_start + n
     inner = np.ones(v_owner.size, bool)
     inner[first] = inner[last] = False
     V[first], V[last] = p.xyz[ia], p.xyz[ib]
     Q[first], Q[last] = p.quat[ia], p.quat[ib]
     C[first], C[last] = p.cum_e[ia], p.cum_e[ib]
-    V[inner], Q[inner], C[inner] = xyz, quat, _interp_cum(p, r0, frac)
+    G[first], G[last] = cs[ia], cs[ib]
+    G[inner], C[inner] = g, _interp_cum(p, r0, frac)
+    V[inner] = on_path if xyz_want is None else xyz_want
+    # every original point inside a stretch, and the new move over its arc position
+    rows, r_owner, r_start = _spans(ia, ib)
+    lo_v, hi_v = v_start[r_owner], v_start[r_owner] + n[r_owner] - 1
+    mv = np.clip(np.searchsorted(G, cs[rows], side="right") - 1, lo_v, hi_v)
+    P = p.xyz[rows]
+    if xyz_want is None and centre_reach_m > 0 and q.shape[0]:
+        V = _centre_vertices(V, inner, P, mv, _CENTRE_REACH * centre_reach_m)
+    if q.shape[0]:
+        q = _pose_ik(fk, q, V[inner], quat_want)
+        xyz, quat = (np.asarray(v, float) for v in fk(q))
+        quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    else:
+        xyz, quat = np.zeros((0, 3)), np.zeros((0, 4))
+    V[inner], Q[inner] = xyz, quat
+    # a new target's distance to the original path (the three segments around its arc
+    # position) and its tool axis against the original one interpolated there
+    own_path = np.full(xyz.shape[0], np.inf)
+    for k in (-1, 0, 1):
+        s1 = np.clip(r1 + k, ia[owner] + 1, ib[owner])
+        own_path = np.minimum(own_path, _point_segment(xyz, p.xyz[s1 - 1], p.xyz[s1])[0])
+    own_ori = axis_angle(quat, quat_want)
     # new moves: chord, filament per m
     m_owner, m_j, mv_start = ragged(n)
     va, vb = v_start[m_owner] + m_j, v_start[m_owner] + m_j + 1
     chord = np.linalg.norm(V[vb] - V[va], axis=1)
     e_new = (C[vb] - C[va]) / np.maximum(chord, 1e-12)
-    # every original point inside a stretch against the new move over its arc position
-    rows, r_owner, r_start = _spans(ia, ib)
-    nr = n[r_owner]
-    jm = np.clip(np.floor((cs[rows] - base[r_owner]) / lam[r_owner] * nr).astype(np.int64),
-                 0, nr - 1)
-    a_i, b_i = v_start[r_owner] + jm, v_start[r_owner] + jm + 1
-    d = V[b_i] - V[a_i]
-    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-30)
-    f = np.clip(np.einsum("ij,ij->i", p.xyz[rows] - V[a_i], d) / dd, 0.0, 1.0)
-    dist = np.linalg.norm(p.xyz[rows] - (V[a_i] + f[:, None] * d), axis=1)
-    ang = axis_angle(p.quat[rows], slerp(Q[a_i], Q[b_i], f))
+    # every original point against the nearest of the new moves around its arc position (with
+    # vertices off the path, a point just before a vertex may be nearer the next move)
+    dist = np.full(rows.size, np.inf)
+    ang = np.zeros(rows.size)
+    for k in (-1, 0, 1):
+        a_i = np.clip(mv + k, lo_v, hi_v)
+        dk, fk_ = _point_segment(P, V[a_i], V[a_i + 1])
+        ak = axis_angle(p.quat[rows], slerp(Q[a_i], Q[a_i + 1], fk_))
+        better = dk < dist
+        dist = np.where(better, dk, dist)
+        ang = np.where(better, ak, ang)
     path = np.maximum.reduceat(dist, r_start)
     ori = np.maximum.reduceat(ang, r_start)
     if own_path.size:
         path = np.maximum(path, _group_max(own_path, owner, n.size))
         ori = np.maximum(ori, _group_max(own_ori, owner, n.size))
-    # filament per m of every original segment against the new moves at both its ends
+    # filament per m of every original segment against every new move it overlaps
     srows, s_owner, s_start = _spans(ia, ib + 1)
-    ns = n[s_owner]
-    scale = ns / lam[s_owner]
-    j0 = np.clip(np.floor((cs[srows - 1] - base[s_owner]) * scale).astype(np.int64), 0, ns - 1)
-    j1 = np.clip(np.ceil((cs[srows] - base[s_owner]) * scale).astype(np.int64) - 1, 0, ns - 1)
+    lo_s, hi_s = v_start[s_owner], v_start[s_owner] + n[s_owner] - 1
+    v0 = np.clip(np.searchsorted(G, cs[srows - 1], side="right") - 1, lo_s, hi_s)
+    v1 = np.clip(np.searchsorted(G, cs[srows], side="left") - 1, lo_s, hi_s)
     seg = p.seg[srows]
     rel = np.zeros(srows.size)
-    for jj in (j0, j1):
-        m = np.abs(e_new[mv_start[s_owner] + jj])
-        excess = np.maximum(np.abs(p.e_per_m[srows] - e_new[mv_start[s_owner] + jj]) * seg
-                            - e_resolution, 0.0)
-        rel = np.maximum(rel, excess / np.maximum(m * seg, 1e-15))
+    for vv in (v0, v1):
+        e_m = e_new[vv - v_start[s_owner] + mv_start[s_owner]]
+        excess = np.maximum(np.abs(p.e_per_m[srows] - e_m) * seg - e_resolution, 0.0)
+        rel = np.maximum(rel, excess / np.maximum(np.abs(e_m) * seg, 1e-15))
     rel = np.where(seg < p.short_m, 0.0, rel)
     rate = np.maximum.reduceat(rel, s_start)
     src_ok = ~_group_max(src_bad.astype(float), owner, n.size).astype(bool)
@@ -288,6 +376,89 @@ def _try(p, q_all, fk, cs, ia, ib, base, lam, n, slerp, axis_angle, e_resolution
                 mv_owner=m_owner, chord=chord, pts_owner=owner,
                 pt_start=pt_start,
                 pts=dict(q=q, xyz=xyz, quat=quat, row0=r0, frac=frac, src=src))
+
+
+def _point_segment(x: np.ndarray, a: np.ndarray, b: np.ndarray):
+    """Distance of points x to segments a -> b, and the fraction of the nearest point."""
+    d = b - a
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-30)
+    f = np.clip(np.einsum("ij,ij->i", x - a, d) / dd, 0.0, 1.0)
+    return np.linalg.norm(x - (a + f[:, None] * d), axis=1), f
+
+
+def _centre_vertices(V: np.ndarray, inner: np.ndarray, P: np.ndarray, move: np.ndarray,
+                     reach_m: float) -> np.ndarray:
+    """Inner vertices moved so that the polyline runs through the middle of the band its points
+    span: a polyline whose vertices lie on a curve keeps the whole sagitta on one side (its
+    chords inside the curve), one through the band's middle splits it, so a chord may be
+    sqrt(2) as long within the same tolerance (4 sqrt(r tol) against sqrt(8 r tol) on a curve
+    of radius r). Each point P (assigned to the move starting at vertex `move`) pulls the
+    vertex of its nearer half of the move: moving that vertex by D moves the polyline next to
+    the point by w D (w the point's weight of that vertex, >= 0.5); each vertex moves by the
+    middle of its points' offsets / w (per axis: the centre of their box), a few times over,
+    never farther than reach_m from where it started on the path (so the written path stays
+    within the tolerance of the original one at its vertices too, and a vertex that few points
+    hold does not wander)."""
+    V0 = V
+    V = V.copy()
+    nv = V.shape[0]
+    for _ in range(_CENTRE_ITERS):
+        a, b = V[move], V[move + 1]
+        _, f = _point_segment(P, a, b)
+        r = P - (a + f[:, None] * (b - a))
+        end = f >= 0.5
+        vid = np.where(end, move + 1, move)
+        w = np.where(end, f, 1.0 - f)
+        off = r / w[:, None]
+        hi = np.full((nv, 3), -np.inf)
+        lo = np.full((nv, 3), np.inf)
+        np.maximum.at(hi, vid, off)
+        np.minimum.at(lo, vid, off)
+        has = inner & np.isfinite(hi[:, 0])
+        V[has] += _CENTRE_GAIN * 0.5 * (hi[has] + lo[has])
+        away = V - V0
+        dist = np.linalg.norm(away, axis=1)
+        far = dist > reach_m
+        V[far] = V0[far] + away[far] * (reach_m / dist[far])[:, None]
+    return V
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = np.moveaxis(a, -1, 0)
+    w2, x2, y2, z2 = np.moveaxis(b, -1, 0)
+    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2],
+                    axis=-1)
+
+
+def _rot_err(target: np.ndarray, cur: np.ndarray) -> np.ndarray:
+    """Small rotation (rad, world axes) from orientation cur to target."""
+    conj = cur * np.array([1.0, -1.0, -1.0, -1.0])
+    d = _quat_mul(target, conj)
+    d = np.where(d[..., :1] < 0, -d, d)
+    return 2.0 * d[..., 1:]
+
+
+def _pose_ik(fk: FkFn, q0: np.ndarray, xyz: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """Joints near q0 whose forward kinematics is the pose (xyz, quat): Newton steps on the
+    Jacobian fk gives by differences (damped least squares, so a robot with fewer effective
+    axes than the pose asks for, a gantry, takes the position alone). The poses are within a
+    path tolerance of FK(q0), so two steps reach nanometres."""
+    K = q0.shape[0]
+    q = q0.copy()
+    eye = np.eye(6)
+    for _ in range(_IK_STEPS):
+        qs = np.concatenate([q] + [q + _IK_DQ * eye[k] for k in range(6)])
+        X, R = (np.asarray(v, float) for v in fk(qs))
+        R = R / np.linalg.norm(R, axis=1, keepdims=True)
+        x0, r0 = X[:K], R[:K]
+        jx = (X[K:].reshape(6, K, 3) - x0) / _IK_DQ
+        jw = _rot_err(R[K:].reshape(6, K, 4), r0) / _IK_DQ
+        J = np.concatenate([jx, jw], axis=2).transpose(1, 2, 0)          # (K, 6 err, 6 q)
+        e = np.concatenate([xyz - x0, _rot_err(quat, r0)], axis=1)
+        JJt = J @ J.transpose(0, 2, 1) + _IK_DAMP * eye
+        q = q + np.einsum("kji,kj->ki", J, np.linalg.solve(JJt, e[..., None])[..., 0])
+    return q
 
 
 def _group_max(values: np.ndarray, owner: np.ndarray, size: int) -> np.ndarray:

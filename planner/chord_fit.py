@@ -1,0 +1,238 @@
+"""Chord fit with vertices off the path: the fewest moves whose polyline holds every original
+point of a chain within the path tolerance (compiled, numba; planner/refit.py checks and uses it).
+
+A sliced curve's points are not on one smooth curve: they wander by a few hundredths of a mm
+(the slicer's rounding, the mesh's facets), so chords whose vertices stay on the original path
+(the refit's equal steps) must be short where the points wander away from them. Here each move
+goes as far as a straight line can hold the points: from the chain's start (a kept target) the
+next vertex is the farthest place along the path (an original point, or the middle of an
+original segment) where a line from the current vertex holds every point in between, the line
+turned about the current vertex into the middle of the points' band (each point's offset over
+its distance from the vertex: the centre of their box, per axis), its end at most `reach_m` off
+the path (so the written path stays within the tolerance of the original one at its vertices
+too). A line also keeps the tool axis the controller interpolates along it within `ori_tol` of
+every point's, and every original segment it spans within `rate_tol` of its filament per mm
+(with the reduction's allowances for the E rounding and for segments shorter than the path
+tolerance). The chain's last vertex is its end (a kept target) as it stands. Greedy, one pass
+per chain: linear in the points for the bounded number of points a move spans.
+
+The result per chain: the arc positions of the new inner vertices along the original path and
+their positions; the caller gives them joints (their poses' inverse kinematics near the joints
+interpolated at that arc position) and checks the polyline again from the poses the joints give.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_STOP_AFTER = 3        # candidates past the last line that held, before a move is closed
+_TURN_FROM = 0.3       # points nearer the vertex than this share of the line do not turn it
+_BAND = 0.9            # share of the tolerance the turn plans with (the rest: across, rounding)
+
+
+@njit(cache=True, error_model="numpy")
+def _slerp1(a, b, f):
+    d = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+    s = 1.0
+    if d < 0.0:
+        s = -1.0
+        d = -d
+    if d > 1.0:
+        d = 1.0
+    om = np.arccos(d)
+    so = np.sin(om)
+    if so < 1e-6:
+        wa, wb = 1.0 - f, f
+    else:
+        wa, wb = np.sin((1.0 - f) * om) / so, np.sin(f * om) / so
+    out = np.empty(4)
+    n = 0.0
+    for i in range(4):
+        out[i] = wa * a[i] + wb * s * b[i]
+        n += out[i] * out[i]
+    n = np.sqrt(n)
+    for i in range(4):
+        out[i] /= n
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _axis_angle1(a, b):
+    """Angle between the tool z axes of two unit quaternions (w, x, y, z)."""
+    za = np.array([2 * (a[1] * a[3] + a[0] * a[2]), 2 * (a[2] * a[3] - a[0] * a[1]),
+                   1 - 2 * (a[1] * a[1] + a[2] * a[2])])
+    zb = np.array([2 * (b[1] * b[3] + b[0] * b[2]), 2 * (b[2] * b[3] - b[0] * b[1]),
+                   1 - 2 * (b[1] * b[1] + b[2] * b[2])])
+    d = za[0] * zb[0] + za[1] * zb[1] + za[2] * zb[2]
+    return np.arccos(min(1.0, max(-1.0, d)))
+
+
+@njit(cache=True, error_model="numpy")
+def _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end, mode, tol,
+                ori_tol, rate_tol, short_m, e_res, reach, out_w, out_q):
+    """Whether a line from vertex w (orientation qw, arc sw, on or after segment k0) to the
+    place at fraction f of segment r (r - 1 -> r; `end`: the chain's end, which stays) holds
+    the points between them, its end turned (mode 0) as far out as the points allow (away
+    from them: on a curve the next line then has the most room), 1: into the middle of what
+    they allow, 2: as little as holds them; its end point and orientation go to out_w,
+    out_q."""
+    b = xyz[r - 1] + f * (xyz[r] - xyz[r - 1])
+    qb = _slerp1(quat[r - 1], quat[r], f)
+    s_end = cs[r - 1] + f * seg[r]
+    length = np.sqrt(((b - w) ** 2).sum())
+    if length < 1e-12:
+        return False
+    u = (b - w) / length
+    wp = b.copy()
+    if not end:
+        # turn the line about w as little as holds the points: along the direction of the
+        # largest offset each point allows an interval of turns (its offset +- most of the
+        # tolerance, over its distance from w); the turn nearest zero in all of them (at the
+        # farthest line that holds, the intervals leave little choice). Across it, the centre
+        e1 = np.zeros(3)
+        big = 0.0
+        for k in range(k0, r):
+            if cs[k] <= sw or cs[k] >= s_end:
+                continue
+            v = xyz[k] - w
+            t = (v * u).sum()
+            off = v - t * u
+            m = (off * off).sum()
+            if t >= _TURN_FROM * length and m > big:
+                big = m
+                e1 = off / np.sqrt(m)
+        if big > 0.0:
+            e2 = np.cross(u, e1)
+            lo1, hi1 = -np.inf, np.inf
+            lo2, hi2 = np.inf, -np.inf
+            band = _BAND * tol
+            for k in range(k0, r):
+                if cs[k] <= sw or cs[k] >= s_end:
+                    continue
+                v = xyz[k] - w
+                t = (v * u).sum()
+                if t < _TURN_FROM * length:
+                    continue
+                o1 = (v * e1).sum()
+                o2 = (v * e2).sum() / t
+                lo1 = max(lo1, (o1 - band) / t)
+                hi1 = min(hi1, (o1 + band) / t)
+                lo2 = min(lo2, o2)
+                hi2 = max(hi2, o2)
+            lim = reach / length
+            lo1, hi1 = max(lo1, -lim), min(hi1, lim)
+            if lo1 > hi1:
+                d1 = 0.5 * (lo1 + hi1)
+            elif mode == 0:
+                d1 = hi1
+            elif mode == 1:
+                d1 = 0.5 * (lo1 + hi1)
+            else:
+                d1 = min(max(0.0, lo1), hi1)
+            shift = length * (d1 * e1 + 0.5 * (lo2 + hi2) * e2)
+            n = np.sqrt((shift ** 2).sum())
+            if n > reach:
+                shift *= reach / n
+            wp = b + shift
+    dv = wp - w
+    dd = (dv * dv).sum()
+    chord = np.sqrt(dd)
+    if chord < 1e-12:
+        return False
+    for k in range(k0, r):
+        if cs[k] <= sw or cs[k] >= s_end:
+            continue
+        t = ((xyz[k] - w) * dv).sum() / dd
+        t = min(1.0, max(0.0, t))
+        c = w + t * dv
+        if ((xyz[k] - c) ** 2).sum() > tol * tol:
+            return False
+        if _axis_angle1(quat[k], _slerp1(qw, qb, t)) > ori_tol:
+            return False
+    # filament per m of the line (what the original path lays between its ends) against every
+    # original segment it spans
+    e0 = cum_e[k0 - 1] + (sw - cs[k0 - 1]) * e_per_m[k0]
+    e1 = cum_e[r - 1] + f * seg[r] * e_per_m[r]
+    e_new = (e1 - e0) / chord
+    for k in range(k0, r + 1):
+        if seg[k] < short_m:
+            continue
+        excess = abs(e_per_m[k] - e_new) * seg[k] - e_res
+        if excess > rate_tol * abs(e_new) * seg[k]:
+            return False
+    out_w[:] = wp
+    out_q[:] = qb
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def fit_chains(xyz, quat, cs, seg, cum_e, e_per_m, ia, ib, off, tol, ori_tol, rate_tol,
+               short_m, e_res, reach, first_mode, out_s, out_xyz, out_count):
+    """Greedy off-path chord fit of every chain (original rows ia[c] .. ib[c]), each line's
+    end turned by the first of the modes first_mode..2 of `_line_holds` that holds; chain c's
+    inner vertices go to out_s (arc position) / out_xyz from off[c] (at most 2 (ib - ia)
+    each), their number to out_count[c] (-1: from some vertex no line held: a vertex turned
+    far out can leave the next line no room, which first_mode = 2 avoids)."""
+    w = np.empty(3)
+    qw = np.empty(4)
+    cand_w = np.empty(3)
+    cand_q = np.empty(4)
+    best_w = np.empty(3)
+    best_q = np.empty(4)
+    for c in range(ia.size):
+        a, z = ia[c], ib[c]
+        base = off[c]
+        w[:] = xyz[a]
+        qw[:] = quat[a]
+        sw = cs[a]
+        k0 = a + 1                       # segment the current vertex lies on (or starts)
+        cnt = 0
+        ok_chain = True
+        while True:
+            best_r = -1
+            best_f = 0.0
+            fails = 0
+            done = False
+            for r in range(k0, z + 1):
+                for half in range(2):
+                    f = 0.5 if half == 0 else 1.0
+                    s = cs[r - 1] + f * seg[r]
+                    if s <= sw + 1e-12:
+                        continue
+                    end = r == z and half == 1
+                    held = False
+                    for mode in range(first_mode, 3):
+                        if _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f,
+                                       end, mode, tol, ori_tol, rate_tol, short_m, e_res,
+                                       reach, cand_w, cand_q):
+                            held = True
+                            break
+                    if held:
+                        best_r, best_f = r, f
+                        best_w[:] = cand_w
+                        best_q[:] = cand_q
+                        fails = 0
+                        if end:
+                            done = True
+                    else:
+                        fails += 1
+                    if fails >= _STOP_AFTER:
+                        break
+                if fails >= _STOP_AFTER or done:
+                    break
+            if done:
+                break
+            if best_r < 0 or cnt >= 2 * (z - a):
+                ok_chain = False
+                break
+            out_s[base + cnt] = cs[best_r - 1] + best_f * seg[best_r]
+            out_xyz[base + cnt] = best_w
+            cnt += 1
+            w[:] = best_w
+            qw[:] = best_q
+            sw = out_s[base + cnt - 1]
+            k0 = best_r if best_f < 1.0 else best_r + 1
+            if k0 > z:
+                ok_chain = False
+                break
+        out_count[c] = cnt if ok_chain else -1

@@ -16,10 +16,75 @@
   at a vertex = turn / mean adjacent length on gentle turns of short segments (an estimate:
   a sliced curve's noise is not in it). Acceleration is not counted: the plan's own dips come
   on top in both plans.
+  With the points' wander ("wander"), proven: a move holds a run of consecutive original
+  points (taken in path order, each by the move nearest it) within path_tol of its line, so
+  inside a slab 2 path_tol wide, so every three of them span a triangle no higher than
+  2 path_tol at its lowest (its width). Where the points need G such parts between two of
+  them, at least G - 2 moves lie wholly on the path between the two (`_wander_extra`), each
+  at least min_s: what no program within the tolerance avoids (assumed: a program's moves
+  hold the points in path order).
 """
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
+
+
+_WINDOW = 24        # points of the longest window the wander bound looks at
+
+
+@njit(cache=True)
+def _wide(xyz, a, b, k, width):
+    """Whether points a, b, k span a triangle wider than `width` (its lowest height)."""
+    u = xyz[b] - xyz[a]
+    v = xyz[k] - xyz[a]
+    c = np.cross(u, v)
+    longest = max(np.sqrt((u * u).sum()), np.sqrt((v * v).sum()),
+                  np.sqrt(((xyz[k] - xyz[b]) ** 2).sum()))
+    return longest > 0 and np.sqrt((c * c).sum()) / longest > width
+
+
+@njit(cache=True)
+def _wander_extra(xyz, t_seg, group_first, group_last, width, min_s):
+    """Least extra time per group of points (group_first[g] .. group_last[g]; t_seg[k] the
+    time at the feed from point k - 1 to point k). A move holds a part of consecutive points
+    no three of which span a triangle wider than `width`; G(u, v), the fewest such parts for
+    points u..v (greedy, optimal for a property every subset of a part has), means at least
+    G - 2 moves lie wholly on the path between points u and v (all but the first and last
+    part's: their vertices lie between their points and their neighbours'), each at least
+    min_s long, so that stretch takes at least (G - 2) min_s - t(u, v) more than at the feed.
+    Windows that do not overlap add up: the best such set (a DP over windows of up to
+    _WINDOW points)."""
+    out = np.zeros(group_first.size)
+    for g in range(group_first.size):
+        f0, f1 = group_first[g], group_last[g]
+        n = f1 - f0 + 1
+        T = np.zeros(n)
+        for k in range(1, n):
+            T[k] = T[k - 1] + t_seg[f0 + k]
+        best = np.zeros(n)               # best[v]: the most extra from windows up to point v
+        for u in range(n):
+            if u > 0 and best[u - 1] > best[u]:
+                best[u] = best[u - 1]
+            start = u                    # the greedy's current part: start .. k - 1
+            parts = 1
+            for k in range(u + 1, min(n, u + _WINDOW)):
+                wide = False
+                for a in range(start, k - 1):
+                    for b in range(a + 1, k):
+                        if _wide(xyz, f0 + a, f0 + b, f0 + k, width):
+                            wide = True
+                            break
+                    if wide:
+                        break
+                if wide:
+                    parts += 1
+                    start = k
+                gain = (parts - 2) * min_s - (T[k] - T[u])
+                if best[u] + gain > best[k]:
+                    best[k] = best[u] + gain
+        out[g] = best[n - 1]
+    return out
 
 
 def _moves(traj):
@@ -108,10 +173,26 @@ def lower_bound(base, min_s: float, path_tol_m: float, rate_tol: float,
     per_seg = L * np.maximum(1.0 / f, min_s / chord)
     group = np.cumsum(new) - 1
     at_feed = float((L / f).sum())
-    groups_only = float(np.maximum(np.bincount(group, weights=L / f), min_s).sum())
+    t_group = np.bincount(group, weights=L / f)
+    groups_only = float(np.maximum(t_group, min_s).sum())
     with_curves = float(np.maximum(np.bincount(group, weights=per_seg), min_s).sum())
+    # the wander: each group's points are its first move's start and every move's end
+    first_move = np.flatnonzero(new)
+    xyz = np.asarray(base.xyz_m, float)
+    rows = np.empty(m.size + first_move.size, np.int64)
+    t_pts = np.zeros(rows.size)                 # time at the feed from the point before
+    gfirst = first_move + np.arange(first_move.size)
+    rows[gfirst] = m[first_move] - 1
+    rest = np.ones(rows.size, bool)
+    rest[gfirst] = False
+    rows[rest] = m
+    t_pts[rest] = L / f
+    glast = np.append(gfirst[1:] - 1, rows.size - 1)
+    wander = _wander_extra(np.ascontiguousarray(xyz[rows]), t_pts, gfirst, glast,
+                           2.0 * path_tol_m, min_s)
     return {"at_feed_s": at_feed, "extra_groups_s": groups_only - at_feed,
-            "extra_bound_s": with_curves - at_feed, "groups": int(group[-1] + 1) if group.size else 0,
+            "extra_bound_s": with_curves - at_feed, "extra_wander_s": float(wander.sum()),
+            "groups": int(group[-1] + 1) if group.size else 0,
             "rate_jumps": int(jump.sum()), "sharp_corners": int(sharp.sum())}
 
 
@@ -141,7 +222,8 @@ def main() -> None:
               f"{lb['extra_groups_s']:.1f} s ({100 * lb['extra_groups_s'] / cyc:.2f} % of the "
               f"cycle) from {lb['rate_jumps']:,} rate jumps and {lb['sharp_corners']:,} sharp "
               f"corners, {lb['extra_bound_s']:.1f} s ({100 * lb['extra_bound_s'] / cyc:.2f} %) "
-              f"with curves")
+              f"with curves (estimate), {lb['extra_wander_s']:.1f} s "
+              f"({100 * lb['extra_wander_s'] / cyc:.2f} %) with the points' wander")
 
 
 if __name__ == "__main__":

@@ -5,8 +5,8 @@ A sliced curve's points are not on one smooth curve: they wander by a few hundre
 (the slicer's rounding, the mesh's facets), so chords whose vertices stay on the original path
 (the refit's equal steps) must be short where the points wander away from them. Here each move
 goes as far as a straight line can hold the points: from the chain's start (a kept target) the
-next vertex is the farthest place along the path (an original point, or the middle of an
-original segment) where a line from the current vertex holds every point in between, the line
+next vertex is the farthest place along the path (an original point, or a quarter, half or
+three quarters along an original segment) where a line from the current vertex holds every point in between, the line
 turned about the current vertex into the middle of the points' band (each point's offset over
 its distance from the vertex: the centre of their box, per axis), its end at most `reach_m` off
 the path (so the written path stays within the tolerance of the original one at its vertices
@@ -25,7 +25,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-_STOP_AFTER = 3        # candidates past the last line that held, before a move is closed
+_SUBSTEPS = 4          # places a move may end at along each original segment
+_STOP_AFTER = 2 * _SUBSTEPS   # places past the last line that held, before a move is closed
 _TURN_FROM = 0.3       # points nearer the vertex than this share of the line do not turn it
 _BAND = 0.9            # share of the tolerance the turn plans with (the rest: across, rounding)
 
@@ -74,8 +75,8 @@ def _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end, mo
     place at fraction f of segment r (r - 1 -> r; `end`: the chain's end, which stays) holds
     the points between them, its end turned (mode 0) as far out as the points allow (away
     from them: on a curve the next line then has the most room), 1: into the middle of what
-    they allow, 2: as little as holds them; its end point and orientation go to out_w,
-    out_q."""
+    they allow, 2: as little as holds them, 3: not at all (the end on the path); its end
+    point and orientation go to out_w, out_q."""
     b = xyz[r - 1] + f * (xyz[r] - xyz[r - 1])
     qb = _slerp1(quat[r - 1], quat[r], f)
     s_end = cs[r - 1] + f * seg[r]
@@ -84,7 +85,7 @@ def _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end, mo
         return False
     u = (b - w) / length
     wp = b.copy()
-    if not end:
+    if not end and mode < 3:
         # turn the line about w as little as holds the points: along the direction of the
         # largest offset each point allows an interval of turns (its offset +- most of the
         # tolerance, over its distance from w); the turn nearest zero in all of them (at the
@@ -166,17 +167,57 @@ def _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end, mo
 
 
 @njit(cache=True, error_model="numpy")
+def _next_vertex(xyz, quat, cs, seg, cum_e, e_per_m, k0, z, w, qw, sw, first_mode, tol, ori_tol,
+                 rate_tol, short_m, e_res, reach, best_w, best_q):
+    """The farthest place a line from vertex w holds the points to (see `_line_holds`): its
+    segment and fraction (-1 where none holds), whether it is the chain's end z; its end
+    point and orientation go to best_w, best_q."""
+    cand_w = np.empty(3)
+    cand_q = np.empty(4)
+    best_r = -1
+    best_f = 0.0
+    fails = 0
+    for r in range(k0, z + 1):
+        for sub in range(1, _SUBSTEPS + 1):
+            f = sub / _SUBSTEPS
+            s = cs[r - 1] + f * seg[r]
+            if s <= sw + 1e-12:
+                continue
+            end = r == z and sub == _SUBSTEPS
+            held = False
+            for mode in range(first_mode, 4):
+                if _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end,
+                               mode, tol, ori_tol, rate_tol, short_m, e_res, reach, cand_w,
+                               cand_q):
+                    held = True
+                    break
+            if held:
+                best_r, best_f = r, f
+                best_w[:] = cand_w
+                best_q[:] = cand_q
+                fails = 0
+                if end:
+                    return best_r, best_f, True
+            else:
+                fails += 1
+                if fails >= _STOP_AFTER:
+                    return best_r, best_f, False
+    return best_r, best_f, False
+
+
+@njit(cache=True, error_model="numpy")
 def fit_chains(xyz, quat, cs, seg, cum_e, e_per_m, ia, ib, off, tol, ori_tol, rate_tol,
                short_m, e_res, reach, first_mode, out_s, out_xyz, out_count):
     """Greedy off-path chord fit of every chain (original rows ia[c] .. ib[c]), each line's
-    end turned by the first of the modes first_mode..2 of `_line_holds` that holds; chain c's
-    inner vertices go to out_s (arc position) / out_xyz from off[c] (at most 2 (ib - ia)
-    each), their number to out_count[c] (-1: from some vertex no line held: a vertex turned
-    far out can leave the next line no room, which first_mode = 2 avoids)."""
+    end turned by the first of the modes first_mode..3 of `_line_holds` that holds; chain c's
+    inner vertices go to out_s (arc position) / out_xyz from off[c] (at most _SUBSTEPS (ib - ia)
+    each), their number to out_count[c] (-1: no line held from some vertex). A vertex turned far
+    out can leave the next line no room: then that vertex is chosen again with the least turn
+    (modes 2, 3), once."""
     w = np.empty(3)
     qw = np.empty(4)
-    cand_w = np.empty(3)
-    cand_q = np.empty(4)
+    pw = np.empty(3)                      # the vertex before the last one, to go back to
+    pq = np.empty(4)
     best_w = np.empty(3)
     best_q = np.empty(4)
     for c in range(ia.size):
@@ -186,52 +227,42 @@ def fit_chains(xyz, quat, cs, seg, cum_e, e_per_m, ia, ib, off, tol, ori_tol, ra
         qw[:] = quat[a]
         sw = cs[a]
         k0 = a + 1                       # segment the current vertex lies on (or starts)
+        ps, pk0 = sw, k0
+        pw[:] = w
+        pq[:] = qw
         cnt = 0
         ok_chain = True
+        went_back = False
         while True:
-            best_r = -1
-            best_f = 0.0
-            fails = 0
-            done = False
-            for r in range(k0, z + 1):
-                for half in range(2):
-                    f = 0.5 if half == 0 else 1.0
-                    s = cs[r - 1] + f * seg[r]
-                    if s <= sw + 1e-12:
-                        continue
-                    end = r == z and half == 1
-                    held = False
-                    for mode in range(first_mode, 3):
-                        if _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f,
-                                       end, mode, tol, ori_tol, rate_tol, short_m, e_res,
-                                       reach, cand_w, cand_q):
-                            held = True
-                            break
-                    if held:
-                        best_r, best_f = r, f
-                        best_w[:] = cand_w
-                        best_q[:] = cand_q
-                        fails = 0
-                        if end:
-                            done = True
-                    else:
-                        fails += 1
-                    if fails >= _STOP_AFTER:
-                        break
-                if fails >= _STOP_AFTER or done:
-                    break
+            r, f, done = _next_vertex(xyz, quat, cs, seg, cum_e, e_per_m, k0, z, w, qw, sw,
+                                      first_mode, tol, ori_tol, rate_tol, short_m, e_res, reach,
+                                      best_w, best_q)
+            if r < 0 and cnt > 0 and not went_back and first_mode < 2:
+                cnt -= 1
+                w[:] = pw
+                qw[:] = pq
+                sw, k0 = ps, pk0
+                went_back = True
+                r, f, done = _next_vertex(xyz, quat, cs, seg, cum_e, e_per_m, k0, z, w, qw, sw,
+                                          2, tol, ori_tol, rate_tol, short_m, e_res, reach,
+                                          best_w, best_q)
+            else:
+                went_back = False
             if done:
                 break
-            if best_r < 0 or cnt >= 2 * (z - a):
+            if r < 0 or cnt >= _SUBSTEPS * (z - a):
                 ok_chain = False
                 break
-            out_s[base + cnt] = cs[best_r - 1] + best_f * seg[best_r]
+            pw[:] = w
+            pq[:] = qw
+            ps, pk0 = sw, k0
+            out_s[base + cnt] = cs[r - 1] + f * seg[r]
             out_xyz[base + cnt] = best_w
             cnt += 1
             w[:] = best_w
             qw[:] = best_q
             sw = out_s[base + cnt - 1]
-            k0 = best_r if best_f < 1.0 else best_r + 1
+            k0 = r if f < 1.0 else r + 1
             if k0 > z:
                 ok_chain = False
                 break

@@ -80,7 +80,7 @@ def ragged(count: np.ndarray):
 
 
 def _stretches(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray, interior: np.ndarray,
-               min_s: float):
+               min_s: float, piece_moves: int = 1 << 40):
     """Kept positions (a, b) of every chain of consecutive moves inside one run, joined where
     the kept target between two moves may go, that holds a short move: the short moves with
     one neighbouring move on either side (a lone short move between two long ones shares their
@@ -109,9 +109,9 @@ def _stretches(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray, interior: 
     ends = np.zeros(starts.size, np.int64)
     np.maximum.at(ends, chain_id[mv], mv)
     a, b = starts - 1, ends
-    # long chains in pieces of about _PIECE_MOVES moves: equal steps then follow a curvature
+    # long chains in pieces of about piece_moves moves: equal steps then follow a curvature
     # that changes along the chain, and a failed fit costs only its piece
-    pieces = np.maximum(np.ceil((b - a) / _PIECE_MOVES).astype(np.int64), 1)
+    pieces = np.maximum(np.ceil((b - a) / piece_moves).astype(np.int64), 1)
     owner, k, _ = ragged(pieces)
     cut_a = a[owner] + (k * (b - a)[owner]) // pieces[owner]
     cut_b = a[owner] + ((k + 1) * (b - a)[owner]) // pieces[owner]
@@ -140,7 +140,15 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
 
     if min_s <= 0 or idx.size < 3:
         return Refit.empty()
-    A, B, cost_old = _stretches(p, idx, feed, ext, interior, min_s)
+    # pieces (for the equal steps and the chord fit) and whole chains of more than a piece
+    # (for the chord fit, which loses at every end it must meet on the path)
+    A, B, cost_old = _stretches(p, idx, feed, ext, interior, min_s, _PIECE_MOVES)
+    Aw, Bw, cw = _stretches(p, idx, feed, ext, interior, min_s)
+    long_chain = Bw - Aw > _PIECE_MOVES
+    n_pieces = A.size
+    A, B = np.concatenate((A, Aw[long_chain])), np.concatenate((B, Bw[long_chain]))
+    cost_old = np.concatenate((cost_old, cw[long_chain]))
+    whole = np.arange(A.size) >= n_pieces
     if A.size == 0:
         return Refit.empty()
     ia, ib = idx[A], idx[B]
@@ -161,6 +169,7 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
     # more easily, fewer save more
     lo = n0 - 1
     hi = np.minimum(n_cur + 1, np.ceil(cost_old / min_s - 1e-9).astype(np.int64))
+    hi = np.where(whole, lo + 1, hi)             # no equal steps over a whole chain
     trial = n0.copy()
     # of every stretch the accepted polyline that takes the least time: its record, its time
     best_rec = np.full(A.size, -1)
@@ -212,6 +221,17 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
         step = lo[act] + 1 if it < _STEP_TRIES else (lo[act] + hi[act]) // 2
         trial[act] = np.where(ok, (lo[act] + hi[act]) // 2, step)
         it += 1
+    # a whole chain's fit against the best of its pieces
+    if whole.any():
+        w = np.flatnonzero(whole)
+        piece_chain = np.searchsorted(A[w], A[:n_pieces], side="right") - 1
+        inside = (piece_chain >= 0) & (B[:n_pieces] <= B[w][np.maximum(piece_chain, 0)])
+        pieces_cost = np.bincount(piece_chain[inside], weights=best_cost[:n_pieces][inside],
+                                  minlength=w.size)
+        wins = (best_rec[w] >= 0) & (best_cost[w] < pieces_cost)
+        best_rec[w[~wins]] = -1
+        lost = inside & wins[np.maximum(piece_chain, 0)]
+        best_rec[:n_pieces][lost] = -1
     acc = np.flatnonzero(best_rec >= 0)
     if acc.size == 0:
         return Refit.empty()
@@ -242,8 +262,8 @@ def _chord_fit(p, cs, ia, ib, path_tol_m, orient_tol_rad, rate_tol, e_resolution
     """The off-path chord fit of every stretch (planner/chord_fit.py): moves per stretch (0
     where no fit held) and the arc positions and positions of the inner vertices of those
     that held, stretch by stretch."""
-    from .chord_fit import fit_chains
-    cap = 2 * (ib - ia)                       # a vertex every half segment at most
+    from .chord_fit import _SUBSTEPS, fit_chains
+    cap = _SUBSTEPS * (ib - ia)               # a vertex at every place at most
     off = np.cumsum(cap) - cap
     out_s = np.zeros(int(cap.sum()))
     out_xyz = np.zeros((out_s.size, 3))

@@ -331,3 +331,86 @@ def test_a_looser_rate_tolerance_merges_across_rate_changes_it_allows():
     assert np.allclose(_filament(loose), _filament(tr), rtol=1e-12)
     with pytest.raises(InputError, match="--rate-tol"):
         ReduceOptions(rate_tol=-0.1).validate()
+
+
+def _covering_rates(orig, e_orig, out):
+    """Filament per mm of every original segment against each written move it overlaps, by
+    arc position along the original path (the written vertices' arc positions come from their
+    nearest point on the original path)."""
+    seg = np.linalg.norm(np.diff(orig, axis=0), axis=1)
+    cs = np.r_[0, np.cumsum(seg)]
+    # arc position of each written vertex: its projection on the nearest original segment
+    a, d = orig[:-1], np.diff(orig, axis=0)
+    v = out.xyz_m
+    t = np.clip(np.einsum("pkj,kj->pk", v[:, None] - a[None], d) / np.einsum("kj,kj->k", d, d),
+                0, 1)
+    dist = np.linalg.norm(v[:, None] - (a[None] + t[..., None] * d[None]), axis=2)
+    k = dist.argmin(axis=1)
+    s = cs[k] + t[np.arange(len(v)), k] * seg[k]
+    rel = []
+    for i in range(1, len(v)):
+        for j in np.flatnonzero((cs[1:] > s[i - 1] + 1e-12) & (cs[:-1] < s[i] - 1e-12)):
+            if seg[j] >= 0.02e-3:
+                rel.append(abs(e_orig[j + 1] - out.e_per_m[i]) / abs(out.e_per_m[i]))
+    return np.array(rel)
+
+
+def test_a_curve_too_tight_for_targets_on_it_is_fit_with_vertices_off_the_path():
+    """A 2.7 mm radius curve sliced into 0.43 mm chords at 40 mm/s (10.75 ms a move), its points
+    wandering 4 um: a 20 ms move is 0.8 mm, and a chord with both ends on the curve stays within
+    0.02 mm only up to sqrt(8 r tol) = 0.66 mm, so targets on the path must slow the curve. A
+    polyline through the middle of the points' band (vertices outside the curve, chords'
+    middles inside) may be 4 sqrt(r tol) = 0.93 mm: the fit's moves hold the feed. Checked
+    independently: every original point within the tolerance of the written polyline, every
+    written vertex within it of the original one, filament exact and per mm within 1 %."""
+    R, step = 2.7e-3, 0.43e-3
+    ang = np.arange(0, 1.2 * np.pi, step / R)
+    arc = np.stack([R * np.cos(ang), R * np.sin(ang), np.zeros_like(ang)], 1)
+    rng = np.random.default_rng(7)
+    arc[1:-1, :2] += rng.uniform(-4e-6, 4e-6, (len(arc) - 2, 2))
+    tr = _traj([arc], feed=0.04)
+    tr = Trajectory(**{**tr.__dict__, "q_rad": np.hstack((arc, np.zeros((len(arc), 3))))})
+    plain, rep0 = reduce_points(tr)
+    out, rep = reduce_points(tr, fk=_gantry_fk)
+    seg = np.r_[0, np.linalg.norm(np.diff(out.xyz_m, axis=0), axis=1)]
+    seg0 = np.r_[0, np.linalg.norm(np.diff(plain.xyz_m, axis=0), axis=1)]
+    # on the path the curve stays slowed; off it, every move but near the ends lasts 20 ms
+    assert rep0.short_moves_slowed > 0.8 * (len(plain) - 1)
+    assert rep.refit_stretches >= 1
+    # slowed: at most the moves next to the run's ends, which stay on the path
+    assert rep.short_moves_slowed <= 3
+    t, t0 = np.sum(seg[1:] / out.feed_m_s[1:]), np.sum(seg0[1:] / plain.feed_m_s[1:])
+    t_feed = np.sum(np.linalg.norm(np.diff(arc, axis=0), axis=1)) / 0.04
+    assert t - t_feed < 0.2 * (t0 - t_feed)
+    # the vertices are off the path: farther than the on-path refit would put them
+    assert _dist_to_polyline(out.xyz_m, arc).max() > 0.005e-3
+    # the written path: every original point within the tolerance of it and every vertex
+    # within it of the original path; the report's deviation is the larger of the two
+    d_pts = _dist_to_polyline(arc, out.xyz_m).max()
+    d_vtx = _dist_to_polyline(out.xyz_m, arc).max()
+    assert d_pts <= 0.02e-3 + 1e-12 and d_vtx <= 0.02e-3 + 1e-12
+    assert rep.max_path_dev_mm == pytest.approx(max(d_pts, d_vtx) * 1e3, abs=1e-6)
+    # joints and poses agree, run ends stay, the filament is exact and per mm within 1 %
+    assert np.allclose(_gantry_fk(out.q_rad)[0], out.xyz_m, atol=1e-12)
+    assert np.array_equal(out.xyz_m[[0, -1]], arc[[0, -1]])
+    assert np.allclose(_filament(out), _filament(tr), rtol=1e-12)
+    assert _covering_rates(arc, tr.e_per_m, out).max() <= 0.01 + 1e-9
+    assert np.all(np.diff(out.source_row) > 0)
+
+
+def test_off_path_vertices_get_the_joints_of_their_pose_on_a_six_axis_robot():
+    """The joints of a vertex off the path: Newton on the forward kinematics from the joints
+    interpolated on the path; the pose they give is the vertex to nanometres."""
+    from planner.pipeline import load_cell, tcp_fk
+    from planner.refit import _pose_ik, _rot_err
+    cell = load_cell(None)
+    fk = lambda q: tcp_fk(cell, q)  # noqa: E731
+    rng = np.random.default_rng(3)
+    q0 = np.array([0.1, 0.3, 0.2, 0.05, 0.9, -0.2]) + rng.uniform(-0.05, 0.05, (50, 6))
+    x0, r0 = fk(q0)
+    want = x0 + rng.uniform(-2e-5, 2e-5, x0.shape)          # 0.02 mm off
+    q = _pose_ik(fk, q0, want, r0)
+    x, r = fk(q)
+    assert np.abs(x - want).max() < 1e-9
+    assert np.abs(_rot_err(r, r0)).max() < 1e-9
+    assert np.abs(q - q0).max() < 1e-3

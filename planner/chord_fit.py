@@ -28,7 +28,7 @@ from numba import njit
 _SUBSTEPS = 4          # places a move may end at along each original segment
 _STOP_AFTER = 2 * _SUBSTEPS   # places past the last line that held, before a move is closed
 _TURN_FROM = 0.3       # points nearer the vertex than this share of the line do not turn it
-_BAND = 0.9            # share of the tolerance the turn plans with (the rest: across, rounding)
+_BAND = 0.97            # share of the tolerance the turn plans with (the rest: across, rounding)
 
 
 @njit(cache=True, error_model="numpy")

@@ -24,7 +24,8 @@ from .gcode import read_gcode, z_drops
 from .normals import NormalOptions, Normals, estimate_normals
 from .orient import OrientOptions, OrientReport, plan_orientation
 from .progress import Progress
-from .reduce import ReduceOptions, ReduceReport, reduce_points
+from .reduce import (ReduceOptions, ReduceReport, reduce_points, slowed_move_caps,
+                     undo_too_fast)
 from .retract import ActionReport, add_standstill_actions, primes_as_standstill, stand_rows
 from .timing import TimingLimits, TimingReport, TravelSpec, time_trajectory
 from .toolpath import Toolpath
@@ -279,9 +280,12 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
         firmware_mm = travel.retract_mm         # stands for a G10's length (not in the file)
         travel = _gcode_retraction(traj, tp, travel)
         try:
+            untimed = traj
             traj, timing = time_trajectory(traj, limits, travel, solver=opts.timing_solver,
                                            progress=bar("timing"),
                                            stand_s=dwell.stand_rows(traj, stand))
+            traj, timing = _retime_slowed(untimed, traj, timing, full, limits, travel, opts,
+                                          stand)
             traj, timing, clear = _lift_travels(traj, timing, cell, opts, crep, limits, travel,
                                                 part, stand)
             rows_before = traj.t_s.copy()
@@ -359,6 +363,27 @@ def _lift_travels(traj, timing, cell, opts, crep, limits, travel, part, stand=No
                                        solver=opts.timing_solver,
                                        stand_s=dwell.stand_rows(traj, stand))
     return traj, timing, clear
+
+
+def _retime_slowed(untimed: Trajectory, timed: Trajectory, timing: TimingReport,
+                   full: Trajectory, limits: TimingLimits, travel: TravelSpec,
+                   opts: PlanOptions, stand) -> tuple[Trajectory, TimingReport]:
+    """A second timing pass where moves the reduction slowed to the minimum take longer than
+    it (their caps raised, planner/reduce.py), and a third that gives any move it made too fast
+    its cap back: the plan is the timing of the final caps, kept where it is shorter."""
+    min_s = travel.min_move_s
+    raised = slowed_move_caps(untimed, timed, full, min_s) if opts.reduce.enabled else None
+    if raised is None:
+        return timed, timing
+
+    def run(feed):
+        return time_trajectory(replace(untimed, feed_m_s=feed), limits, travel,
+                               solver=opts.timing_solver, stand_s=dwell.stand_rows(untimed, stand))
+    t2, r2 = run(raised)
+    back = undo_too_fast(untimed, t2, raised, np.asarray(untimed.feed_m_s, float), min_s)
+    if back is not None:
+        t2, r2 = run(back)
+    return (t2, r2) if r2.cycle_s < timing.cycle_s else (timed, timing)
 
 
 def _gcode_retraction(traj: Trajectory, tp: Toolpath, travel: TravelSpec) -> TravelSpec:

@@ -473,3 +473,84 @@ def thin_travel(traj: Trajectory, min_move_s: float,
         "feed_m_s", "e_per_m", "source_row", "branch", "unreachable", "t_s", "v_m_s",
         "e_rate_mm_s")}
     return replace(traj, **fields), idx
+
+
+SLOWED_SLACK = 0.02    # a slowed move lasting this much over the minimum gets a higher cap
+
+
+def _gcode_feed_bound(untimed: Trajectory, full: Trajectory) -> np.ndarray:
+    """Per row of the reduced trajectory: the slowest G-code feed of the original rows its move
+    replaces (source rows after the previous row's, up to its own), inf where unknown."""
+    src = np.asarray(untimed.source_row, np.int64)
+    fsrc = np.asarray(full.source_row, np.int64)
+    ffeed = np.asarray(full.feed_m_s, float)
+    ok = fsrc >= 0
+    order = np.argsort(fsrc[ok], kind="stable")
+    keys, feeds = fsrc[ok][order], ffeed[ok][order]
+    out = np.full(src.size, np.inf)
+    if keys.size == 0 or src.size < 2:
+        return out
+    prev = np.concatenate(([-1], src[:-1]))
+    valid = (src >= 0) & (prev >= 0) & (src > prev)
+    lo = np.searchsorted(keys, prev[valid], side="right")
+    hi = np.searchsorted(keys, src[valid], side="right")
+    good = hi > lo
+    mins = np.full(lo.size, np.inf)
+    if good.any():
+        mins[good] = _range_min(feeds, lo[good], hi[good])
+    out[np.flatnonzero(valid)] = mins
+    return out
+
+
+def _range_min(values: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """min(values[lo:hi]) for every range (hi > lo), vectorised over ranges of any lengths."""
+    rows, owner, start = _spans(lo - 1, hi)
+    return np.minimum.reduceat(values[rows], start)
+
+
+def slowed_move_caps(untimed: Trajectory, timed: Trajectory, full: Trajectory, min_s: float,
+                     slack: float = SLOWED_SLACK) -> np.ndarray | None:
+    """Feeds for a second timing pass. A move the reduction slowed to last min_s at its cap
+    takes longer in the timed plan where it accelerates into or out of it below the cap; its
+    cap goes up by the ratio of its planned time to min_s, never above the G-code's feed for
+    it (`full`: the unreduced rows). None when no move would gain; the extruding rows of
+    untimed and timed must correspond in order (else None)."""
+    ext_in = np.flatnonzero(np.asarray(untimed.extrude, bool))
+    ext_t = np.flatnonzero(np.asarray(timed.extrude, bool))
+    if min_s <= 0 or ext_in.size != ext_t.size or ext_in.size == 0 or ext_t[0] == 0 \
+            or ext_in[0] == 0:
+        return None
+    xyz = np.asarray(untimed.xyz_m, float)
+    length = np.maximum(np.linalg.norm(xyz[ext_in] - xyz[ext_in - 1], axis=1), _MIN_SEG_M)
+    feed = np.asarray(untimed.feed_m_s, float)
+    bound = _gcode_feed_bound(untimed, full)[ext_in]
+    capped = (np.abs(length / feed[ext_in] - min_s) <= 1e-6 * min_s) & \
+        (feed[ext_in] < bound * (1 - 1e-9)) & np.isfinite(bound)
+    t = np.asarray(timed.t_s, float)
+    dur = t[ext_t] - t[ext_t - 1]
+    long = capped & (dur > min_s * (1 + slack))
+    if not long.any():
+        return None
+    new = feed.copy()
+    rows = ext_in[long]
+    new[rows] = np.minimum(bound[long], feed[rows] * dur[long] / min_s)
+    return new
+
+
+def undo_too_fast(untimed: Trajectory, timed: Trajectory, raised: np.ndarray,
+                  before: np.ndarray, min_s: float) -> np.ndarray | None:
+    """After a pass with raised caps: the moves it raised that now last less than min_s get
+    their cap back (None when none does)."""
+    ext_in = np.flatnonzero(np.asarray(untimed.extrude, bool))
+    ext_t = np.flatnonzero(np.asarray(timed.extrude, bool))
+    if ext_in.size != ext_t.size:
+        return None
+    t = np.asarray(timed.t_s, float)
+    dur = t[ext_t] - t[ext_t - 1]
+    up = raised[ext_in] > before[ext_in]
+    fast = up & (dur < min_s * (1 - 1e-6))
+    if not fast.any():
+        return None
+    out = raised.copy()
+    out[ext_in[fast]] = before[ext_in[fast]]
+    return out

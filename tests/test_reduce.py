@@ -414,3 +414,37 @@ def test_off_path_vertices_get_the_joints_of_their_pose_on_a_six_axis_robot():
     assert np.abs(x - want).max() < 1e-9
     assert np.abs(_rot_err(r, r0)).max() < 1e-9
     assert np.abs(q - q0).max() < 1e-3
+
+
+def test_a_slowed_move_that_takes_longer_than_the_minimum_gets_a_higher_cap():
+    """The second timing pass: a move the reduction capped to last 20 ms that the timed plan
+    takes 30 ms over (it accelerates into it below the cap) gets its cap raised by 30 / 20,
+    never above the G-code's feed for it; a move it then makes too fast gets its cap back."""
+    from planner.reduce import slowed_move_caps, undo_too_fast
+    x = np.array([0.0, 10.0, 10.4, 10.8, 20.0]) * 1e-3       # 0.4 mm moves between lines
+    pts = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    full = _traj([pts], feed=0.05)
+    feed = np.array([0.05, 0.05, 0.02, 0.02, 0.05])            # 0.4 mm / 20 ms = 20 mm/s
+    untimed = Trajectory(**{**full.__dict__, "feed_m_s": feed})
+    full = Trajectory(**{**full.__dict__, "feed_m_s": np.array([0.05, 0.05, 0.05, 0.025, 0.05])})
+    t = np.cumsum([0.0, 0.2, 0.030, 0.0203, 0.184])
+    timed = Trajectory(**{**untimed.__dict__, "t_s": t, "v_m_s": np.zeros(5),
+                          "e_rate_mm_s": np.zeros(5)})
+    raised = slowed_move_caps(untimed, timed, full, 0.02)
+    # the 30 ms move: 20 mm/s x 1.5; the 20.3 ms one is within the 2 % slack and stays; lines
+    # (not capped) stay
+    assert raised[2] == pytest.approx(0.03) and raised[3] == 0.02
+    assert np.array_equal(raised[[0, 1, 4]], feed[[0, 1, 4]])
+    # the G-code's feed bounds the raise
+    slow_full = Trajectory(**{**full.__dict__, "feed_m_s": np.array([0.05, 0.05, 0.024, 0.05,
+                                                                      0.05])})
+    assert slowed_move_caps(untimed, timed, slow_full, 0.02)[2] == pytest.approx(0.024)
+    # after the pass the raised move lasts 18 ms: its cap goes back
+    t2 = np.cumsum([0.0, 0.2, 0.018, 0.0203, 0.184])
+    timed2 = Trajectory(**{**timed.__dict__, "t_s": t2})
+    back = undo_too_fast(untimed, timed2, raised, feed, 0.02)
+    assert np.array_equal(back, feed)
+    # nothing to gain: None
+    t3 = np.cumsum([0.0, 0.2, 0.020, 0.020, 0.184])
+    assert slowed_move_caps(untimed, Trajectory(**{**timed.__dict__, "t_s": t3}), full,
+                            0.02) is None

@@ -82,18 +82,20 @@ def _plan(f: Path, opts: PlanOptions, collision: bool = True):
     return res, tag
 
 
-def _pair(f: Path):
-    """The file planned without and with reduction, both with the collision check, or both
-    without it where either plan has rows under the clearance (the table says how many)."""
+def _pair(f: Path, rate_tol: float = ReduceOptions.rate_tol):
+    """The file planned without and with reduction (at `rate_tol`), both with the collision
+    check, or both without it where either plan has rows under the clearance (the table says
+    how many)."""
+    reduced = PlanOptions(reduce=ReduceOptions(rate_tol=rate_tol))
     base, tag = _plan(f, PlanOptions(reduce=ReduceOptions(enabled=False)))
-    res, _ = _plan(f, PlanOptions())
+    res, _ = _plan(f, reduced)
     under = max(base.collision_count, res.collision_count)
     if (res.timing is None or base.timing is None) and under and \
             res.orient.unreachable_count == 0 and base.orient.unreachable_count == 0:
         # rows under the collision clearance make the plan infeasible: the reduction and the
         # program are measured on the plans without the check
         base, tag = _plan(f, PlanOptions(reduce=ReduceOptions(enabled=False)), collision=False)
-        res, _ = _plan(f, PlanOptions(), collision=False)
+        res, _ = _plan(f, reduced, collision=False)
         tag += f" (--no-collision: {under:,} rows under the clearance with it)"
     return base, res, tag
 
@@ -102,20 +104,25 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--max-lines", type=int, default=20000)
+    ap.add_argument("--rate-tol", type=float, default=ReduceOptions.rate_tol,
+                    help="the reduced plans' --rate-tol")
+    ap.add_argument("--only", nargs="*", default=None, help="file names to plan (default all)")
     a = ap.parse_args()
-    files = sorted(a.data.rglob("*.gcode"))
+    files = sorted(f for f in a.data.rglob("*.gcode") if not a.only or f.name in a.only)
     if not files:
         raise SystemExit(f"no G-code under {a.data}")
     print("| file | targets before / after | moves/s p50 / p99 / max (before p99) | shortest move ms "
           "| max deviation mm / deg | short moves slowed (under the minimum) | modules | cycle s before -> after | "
-          "change | extra s: minimum / accelerations / travel | least extra s: rate, corners / + curves | "
+          "change | extra s: minimum / accelerations / travel | least extra s: rate, corners / + curves / wander | "
           "refit chains (moves before -> after) | "
           "hops over beads 0.25 / 0.45 mm | retracts / primes at standstill (s) | "
           "RAPID warnings |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     wall, cpu = time.perf_counter(), time.process_time()
     for f in files:
-        base, res, tag = _pair(f)
+        base, res, tag = _pair(f, a.rate_tol)
+        if a.rate_tol != ReduceOptions.rate_tol:
+            tag += f" (--rate-tol {a.rate_tol:g})"
         if res.timing is None or base.timing is None:
             print(f"| {f.relative_to(a.data)}{tag} | infeasible |" + " |" * 13)
             continue
@@ -142,7 +149,8 @@ def main() -> None:
               f"({rep.short_moves_under_minimum:,}) | {modules} | "
               f"{c0:.1f} -> {c1:.1f} | {100 * (c1 / c0 - 1):+.2f} % | "
               f"{bd['minimum_s']:.1f} / {accel:+.1f} / {bd['other_s'] + bd['path_s']:+.1f} | "
-              f"{lb['extra_groups_s']:.1f} / {lb['extra_bound_s']:.1f} | "
+              f"{lb['extra_groups_s']:.1f} / {lb['extra_bound_s']:.1f} / "
+              f"{lb['extra_wander_s']:.1f} | "
               f"{rep.refit_stretches:,} ({rep.refit_moves_before:,} -> {rep.refit_moves_after:,}) | "
               f"{hops_over_beads(traj, 0.25)} / {hops_over_beads(traj, 0.45)} | "
               f"{res.actions.retracts:,} / {res.actions.primes:,} ({res.actions.standstill_s:.1f}) | "

@@ -524,8 +524,9 @@ def slowed_move_caps(untimed: Trajectory, timed: Trajectory, full: Trajectory, m
     length = np.maximum(np.linalg.norm(xyz[ext_in] - xyz[ext_in - 1], axis=1), _MIN_SEG_M)
     feed = np.asarray(untimed.feed_m_s, float)
     bound = _gcode_feed_bound(untimed, full)[ext_in]
-    capped = (np.abs(length / feed[ext_in] - min_s) <= 1e-6 * min_s) & \
-        (feed[ext_in] < bound * (1 - 1e-9)) & np.isfinite(bound)
+    f_in = feed[ext_in]
+    at_min = np.abs(length - f_in * min_s) <= 1e-6 * min_s * np.maximum(f_in, 1e-12)
+    capped = at_min & (f_in > 0) & (f_in < bound * (1 - 1e-9)) & np.isfinite(bound)
     t = np.asarray(timed.t_s, float)
     dur = t[ext_t] - t[ext_t - 1]
     long = capped & (dur > min_s * (1 + slack))

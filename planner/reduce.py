@@ -17,12 +17,15 @@ number of passes grows with the logarithm of the longest merge):
    one (a run's start point and last target never go) whose removal stays within the
    tolerances and deviates less is dropped;
 3. with the robot's forward kinematics given, chains of short moves that neither step removes
-   get new targets spaced along the original path (planner/refit.py), where that stays within
-   the tolerances and takes less time with the minimum;
+   get new targets (planner/refit.py: a chord fit with vertices off the path, or equal steps
+   along it), where that stays within the tolerances and takes less time with the minimum;
 4. a short move left keeps its geometry and gets the feed that makes it last `min_move_s` (a
    zero-length move over the timing stage's 1 um path), except a move shorter than the path
    tolerance next to a point inside a bead: it keeps path_tol / min_move_s (1 mm/s), since a
    slower nozzle stands in the bead, and is counted as under the minimum.
+
+After timing, `slowed_move_caps` / `undo_too_fast` give the pipeline's second timing pass the
+caps of slowed moves that took longer than the minimum (see there).
 
 Only interior targets of a run go: a run's start point, its last target, rows where the layer,
 the IK branch or the reachability changes stay. Kept rows keep their orient-stage pose and joints

@@ -8,22 +8,28 @@ the same stretch resampled into 1.2 mm chords stays 0.011 mm off the curve and r
 
 A stretch is a chain of consecutive moves inside one run that holds a short move (the short
 moves and one neighbouring move on either side no longer than three shortest moves), joined
-where the kept target between two moves may go (`reduce._interior`), in pieces of about eight
-moves. Its original polyline (every row of the orient stage, not only the kept ones) is
-resampled at n equal steps of arc length: n the fewest that give moves of at least `min_move_s`
-at the stretch's feed, then one more at a time, then by bisection up to the most moves that
-could still take less time than the stretch does now (each move counted at max(min_move_s,
-length / feed)). A new target lies on an original segment:
-its joints are interpolated linearly between the segment's ends and its pose is their forward
-kinematics, so FK(q) = pose holds exactly on every row, and the joints stay inside the limits
-and on the branch of both ends. Accepted where every original point of the stretch is within
-`path_tol` of the new polyline, its tool axis within `orient_tol` of the axis the controller
-interpolates there, every new target within both of the original path, and every original
-segment's filament per mm within `rate_tol` of each new move it overlaps (with the reduction's
-allowances for the G-code's E rounding and for segments shorter than the path tolerance), and
-where the stretch then takes less time. The
-filament of the stretch is split by arc length, so each new move carries what the original
-path lays along it and the stretch's total is exact.
+where the kept target between two moves may go (`reduce._interior`): whole, and in pieces of
+about eight moves. Two fits are tried, and of every stretch the accepted polyline that takes
+least time is kept (a whole chain's where it beats the best of its pieces):
+- the chord fit with vertices off the path (planner/chord_fit.py, on pieces and whole chains):
+  each move as long as a line can hold the original points;
+- equal steps (on pieces): the original polyline (every row of the orient stage, not only the
+  kept ones) resampled at n equal steps of arc length, n the fewest that give moves of at
+  least `min_move_s` at the stretch's feed, then one more at a time, then by bisection up to
+  the most moves that could still take less time than the stretch does now (each move counted
+  at max(min_move_s, length / feed)); each inner vertex then moved from the path into the
+  middle of the band its points span (`_centre_vertices`), at most 0.95 path_tol.
+A new vertex's joints: Newton steps on the forward kinematics (`_pose_ik`) from the joints
+interpolated at its arc position to its position and the tool orientation interpolated there,
+so FK(q) = pose holds on every row and the joints stay on the branch of both ends. A polyline
+is checked on the poses its joints give: accepted where every original point of the stretch is
+within `path_tol` of the nearest new move, its tool axis within `orient_tol` of the axis the
+controller interpolates there, every new vertex within both of the original path, and every
+original segment's filament per mm within `rate_tol` of each new move it overlaps (with the
+reduction's allowances for the G-code's E rounding and for segments shorter than the path
+tolerance), and where the stretch then takes less time. The filament of the stretch is split
+by arc length, so each new move carries what the original path lays along it and the
+stretch's total is exact.
 """
 from __future__ import annotations
 

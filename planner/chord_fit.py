@@ -58,14 +58,34 @@ def _slerp1(a, b, f):
 
 
 @njit(cache=True, error_model="numpy")
-def _axis_angle1(a, b):
-    """Angle between the tool z axes of two unit quaternions (w, x, y, z)."""
-    za = np.array([2 * (a[1] * a[3] + a[0] * a[2]), 2 * (a[2] * a[3] - a[0] * a[1]),
-                   1 - 2 * (a[1] * a[1] + a[2] * a[2])])
-    zb = np.array([2 * (b[1] * b[3] + b[0] * b[2]), 2 * (b[2] * b[3] - b[0] * b[1]),
-                   1 - 2 * (b[1] * b[1] + b[2] * b[2])])
-    d = za[0] * zb[0] + za[1] * zb[1] + za[2] * zb[2]
-    return np.arccos(min(1.0, max(-1.0, d)))
+def _axis_off(qk, qa, qb, f):
+    """Angle between the tool z axis of unit quaternion qk (w, x, y, z) and that of
+    slerp(qa, qb, f), in scalars (this runs for every point of every line tried)."""
+    d = qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3]
+    s = 1.0
+    if d < 0.0:
+        s = -1.0
+        d = -d
+    if d > 1.0:
+        d = 1.0
+    om = np.arccos(d)
+    so = np.sin(om)
+    if so < 1e-6:
+        wa, wb = 1.0 - f, f
+    else:
+        wa, wb = np.sin((1.0 - f) * om) / so, np.sin(f * om) / so
+    wb *= s
+    w = wa * qa[0] + wb * qb[0]
+    x = wa * qa[1] + wb * qb[1]
+    y = wa * qa[2] + wb * qb[2]
+    z = wa * qa[3] + wb * qb[3]
+    n2 = w * w + x * x + y * y + z * z
+    za0, za1, za2 = 2 * (x * z + w * y) / n2, 2 * (y * z - w * x) / n2, 1 - 2 * (x * x + y * y) / n2
+    zb0 = 2 * (qk[1] * qk[3] + qk[0] * qk[2])
+    zb1 = 2 * (qk[2] * qk[3] - qk[0] * qk[1])
+    zb2 = 1 - 2 * (qk[1] * qk[1] + qk[2] * qk[2])
+    c = za0 * zb0 + za1 * zb1 + za2 * zb2
+    return np.arccos(min(1.0, max(-1.0, c)))
 
 
 @njit(cache=True, error_model="numpy")
@@ -95,13 +115,14 @@ def _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end, mo
         for k in range(k0, r):
             if cs[k] <= sw or cs[k] >= s_end:
                 continue
-            v = xyz[k] - w
-            t = (v * u).sum()
-            off = v - t * u
-            m = (off * off).sum()
+            v0, v1, v2 = xyz[k, 0] - w[0], xyz[k, 1] - w[1], xyz[k, 2] - w[2]
+            t = v0 * u[0] + v1 * u[1] + v2 * u[2]
+            o0, o1, o2 = v0 - t * u[0], v1 - t * u[1], v2 - t * u[2]
+            m = o0 * o0 + o1 * o1 + o2 * o2
             if t >= _TURN_FROM * length and m > big:
                 big = m
-                e1 = off / np.sqrt(m)
+                sm = np.sqrt(m)
+                e1[0], e1[1], e1[2] = o0 / sm, o1 / sm, o2 / sm
         if big > 0.0:
             e2 = np.cross(u, e1)
             lo1, hi1 = -np.inf, np.inf
@@ -110,16 +131,16 @@ def _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end, mo
             for k in range(k0, r):
                 if cs[k] <= sw or cs[k] >= s_end:
                     continue
-                v = xyz[k] - w
-                t = (v * u).sum()
+                v0, v1, v2 = xyz[k, 0] - w[0], xyz[k, 1] - w[1], xyz[k, 2] - w[2]
+                t = v0 * u[0] + v1 * u[1] + v2 * u[2]
                 if t < _TURN_FROM * length:
                     continue
-                o1 = (v * e1).sum()
-                o2 = (v * e2).sum() / t
-                lo1 = max(lo1, (o1 - band) / t)
-                hi1 = min(hi1, (o1 + band) / t)
-                lo2 = min(lo2, o2)
-                hi2 = max(hi2, o2)
+                a1 = v0 * e1[0] + v1 * e1[1] + v2 * e1[2]
+                a2 = (v0 * e2[0] + v1 * e2[1] + v2 * e2[2]) / t
+                lo1 = max(lo1, (a1 - band) / t)
+                hi1 = min(hi1, (a1 + band) / t)
+                lo2 = min(lo2, a2)
+                hi2 = max(hi2, a2)
             lim = reach / length
             lo1, hi1 = max(lo1, -lim), min(hi1, lim)
             if lo1 > hi1:
@@ -140,21 +161,23 @@ def _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end, mo
     chord = np.sqrt(dd)
     if chord < 1e-12:
         return False
+    tol2 = tol * tol
     for k in range(k0, r):
         if cs[k] <= sw or cs[k] >= s_end:
             continue
-        t = ((xyz[k] - w) * dv).sum() / dd
+        p0, p1, p2 = xyz[k, 0] - w[0], xyz[k, 1] - w[1], xyz[k, 2] - w[2]
+        t = (p0 * dv[0] + p1 * dv[1] + p2 * dv[2]) / dd
         t = min(1.0, max(0.0, t))
-        c = w + t * dv
-        if ((xyz[k] - c) ** 2).sum() > tol * tol:
+        q0, q1, q2 = p0 - t * dv[0], p1 - t * dv[1], p2 - t * dv[2]
+        if q0 * q0 + q1 * q1 + q2 * q2 > tol2:
             return False
-        if _axis_angle1(quat[k], _slerp1(qw, qb, t)) > ori_tol:
+        if _axis_off(quat[k], qw, qb, t) > ori_tol:
             return False
     # filament per m of the line (what the original path lays between its ends) against every
     # original segment it spans
     e0 = cum_e[k0 - 1] + (sw - cs[k0 - 1]) * e_per_m[k0]
-    e1 = cum_e[r - 1] + f * seg[r] * e_per_m[r]
-    e_new = (e1 - e0) / chord
+    e_end = cum_e[r - 1] + f * seg[r] * e_per_m[r]
+    e_new = (e_end - e0) / chord
     for k in range(k0, r + 1):
         if seg[k] < short_m:
             continue

@@ -47,7 +47,7 @@ _CHORD_MARGIN = 1.01  # arc steps this much longer than the shortest move: a cho
 _CENTRE_ITERS = 6     # vertex moves towards the middle of the points' band
 _CENTRE_GAIN = 0.7    # ... each this share of the way (neighbouring vertices pull together)
 _CENTRE_REACH = 0.95  # ... up to this share of the path tolerance from the path
-_IK_STEPS = 2         # Newton steps to the joints of a vertex off the path
+_IK_STEPS = 3         # Newton steps to the joints of a vertex off the path
 _IK_DQ = 1e-6         # rad, joint step of the difference Jacobian
 _IK_DAMP = 1e-12      # damped least squares (m^2, rad^2)
 
@@ -467,22 +467,26 @@ def _rot_err(target: np.ndarray, cur: np.ndarray) -> np.ndarray:
 
 def _pose_ik(fk: FkFn, q0: np.ndarray, xyz: np.ndarray, quat: np.ndarray) -> np.ndarray:
     """Joints near q0 whose forward kinematics is the pose (xyz, quat): Newton steps on the
-    Jacobian fk gives by differences (damped least squares, so a robot with fewer effective
-    axes than the pose asks for, a gantry, takes the position alone). The poses are within a
-    path tolerance of FK(q0), so two steps reach nanometres."""
+    Jacobian fk gives by differences at q0 (damped least squares, so a robot with fewer
+    effective axes than the pose asks for, a gantry, takes the position alone). The poses are
+    within a path tolerance of FK(q0), so the Jacobian of q0 serves every step and a few steps
+    reach nanometres."""
     K = q0.shape[0]
-    q = q0.copy()
     eye = np.eye(6)
-    for _ in range(_IK_STEPS):
-        qs = np.concatenate([q] + [q + _IK_DQ * eye[k] for k in range(6)])
-        X, R = (np.asarray(v, float) for v in fk(qs))
-        R = R / np.linalg.norm(R, axis=1, keepdims=True)
-        x0, r0 = X[:K], R[:K]
-        jx = (X[K:].reshape(6, K, 3) - x0) / _IK_DQ
-        jw = _rot_err(R[K:].reshape(6, K, 4), r0) / _IK_DQ
-        J = np.concatenate([jx, jw], axis=2).transpose(1, 2, 0)          # (K, 6 err, 6 q)
+    qs = np.concatenate([q0] + [q0 + _IK_DQ * eye[k] for k in range(6)])
+    X, R = (np.asarray(v, float) for v in fk(qs))
+    R = R / np.linalg.norm(R, axis=1, keepdims=True)
+    x0, r0 = X[:K], R[:K]
+    jx = (X[K:].reshape(6, K, 3) - x0) / _IK_DQ
+    jw = _rot_err(R[K:].reshape(6, K, 4), r0) / _IK_DQ
+    J = np.concatenate([jx, jw], axis=2).transpose(1, 2, 0)          # (K, 6 err, 6 q)
+    JJt = J @ J.transpose(0, 2, 1) + _IK_DAMP * eye
+    q = q0.copy()
+    for step in range(_IK_STEPS):
+        if step:
+            x0, r0 = (np.asarray(v, float) for v in fk(q))
+            r0 = r0 / np.linalg.norm(r0, axis=1, keepdims=True)
         e = np.concatenate([xyz - x0, _rot_err(quat, r0)], axis=1)
-        JJt = J @ J.transpose(0, 2, 1) + _IK_DAMP * eye
         q = q + np.einsum("kji,kj->ki", J, np.linalg.solve(JJt, e[..., None])[..., 0])
     return q
 

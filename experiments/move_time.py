@@ -87,6 +87,144 @@ def _wander_extra(xyz, t_seg, group_first, group_last, width, min_s):
     return out
 
 
+_CELLS = 16         # places per segment where the ends bound lets a vertex's nearest path point be
+_CELL_WINDOW = 96   # cells of the longest move it looks at (longer ones count as free)
+
+
+@njit(cache=True)
+def _wide_pts(a, b, c, width):
+    """Whether points a, b, c (3-vectors) span a triangle wider than `width` (scalars only)."""
+    u0, u1, u2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    v0, v1, v2 = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+    w0, w1, w2 = c[0] - b[0], c[1] - b[1], c[2] - b[2]
+    x0, x1, x2 = u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0
+    longest2 = max(u0 * u0 + u1 * u1 + u2 * u2, v0 * v0 + v1 * v1 + v2 * v2,
+                   w0 * w0 + w1 * w1 + w2 * w2)
+    area2 = x0 * x0 + x1 * x1 + x2 * x2
+    return longest2 > 0 and area2 > width * width * longest2
+
+
+@njit(cache=True)
+def _ends_extra(xyz, t_seg, group_first, group_last, width, min_s):
+    """Least extra time per group (as `_wander_extra`) when every vertex of a program also lies
+    within the tolerance of the original path, as the reducer's rules ask (a kept point is on
+    it, a refit vertex within the tolerance): a move from vertex Va to Vb then holds, within the
+    tolerance of its line, the path points Ba, Bb nearest its vertices and every original point
+    between them, so no three of those span a triangle wider than `width`; the same holds for
+    any part of the path between them (the tube is convex). Each segment is cut into _CELLS
+    cells; a move whose nearest path points lie in cells A and B holds at least the path from
+    the end of cell A to the start of cell B (checked on those two places and the points
+    between) and lasts at most the path from the start of A to the end of B at the feeds:
+    extra >= min_s - that. The least sum over all chains of such moves from the group's first
+    point to its last (a DP over cells; moves longer than _CELL_WINDOW cells count as free and
+    feasible, which only lowers it)."""
+    out = np.zeros(group_first.size)
+    S = _CELLS
+    for g in range(group_first.size):
+        f0, f1 = group_first[g], group_last[g]
+        nseg = f1 - f0
+        if nseg < 1:
+            continue
+        nb = nseg * S + 1                       # cell boundaries
+        pos = np.empty((nb, 3))
+        tb = np.empty(nb)
+        t_acc = 0.0
+        for k in range(nseg):
+            a = xyz[f0 + k]
+            b = xyz[f0 + k + 1]
+            for j in range(S):
+                pos[k * S + j] = a + (j / S) * (b - a)
+                tb[k * S + j] = t_acc + (j / S) * t_seg[f0 + k + 1]
+            t_acc += t_seg[f0 + k + 1]
+        pos[nb - 1] = xyz[f1]
+        tb[nb - 1] = t_acc
+        ncell = nb - 1
+        # state c (0..ncell - 1): a vertex's nearest path point in cell c; state ncell: the
+        # group's first point exactly (the start), reached at no cost
+        best = np.full(ncell, 1e300)
+        pmin = np.full(ncell, 1e300)            # running minimum of best
+        final = 1e300
+        for A in range(-1, ncell):
+            if A >= 0:
+                if A > 0 and pmin[A - 1] < pmin[A]:
+                    pmin[A] = pmin[A - 1]
+                # moves longer than the window: free
+                lo_free = A - _CELL_WINDOW
+                if lo_free >= 0 and pmin[lo_free] < best[A]:
+                    best[A] = pmin[lo_free]
+                if A > _CELL_WINDOW and 0.0 < best[A]:
+                    best[A] = min(best[A], 0.0)   # a free move from the start
+                if best[A] < pmin[A]:
+                    pmin[A] = best[A]
+                base = best[A]
+                start_b = A + 1                     # the held path starts at the end of cell A
+                t_from = tb[A]
+            else:
+                base = 0.0
+                start_b = 0
+                t_from = 0.0
+            if base >= 1e299:
+                continue
+            # extend the move's end cell B = A .. A + window; the held set: pos[start_b], the
+            # original points strictly after it and before pos[B], and pos[B]
+            held = np.empty((S * 8 + 8, 3))
+            nh = 1
+            held[0] = pos[start_b]
+            ok_all = True
+            for B in range(max(A, 0), min(ncell, max(A, 0) + _CELL_WINDOW)):
+                end_b = B                           # the held path ends at the start of cell B
+                if end_b > start_b:
+                    # a new original point passed (a boundary at a segment's start)?
+                    if end_b % S == 0 and end_b - 1 >= start_b and nh < held.shape[0]:
+                        pt = pos[end_b]
+                        # the point itself is at boundary end_b: add it to the held set after
+                        # checking its triangles with two held ones
+                        for i in range(nh):
+                            for j in range(i + 1, nh):
+                                if _wide_pts(held[i], held[j], pt, width):
+                                    ok_all = False
+                                    break
+                            if not ok_all:
+                                break
+                        if not ok_all:
+                            break
+                        held[nh] = pt
+                        nh += 1
+                    else:
+                        e = pos[end_b]
+                        for i in range(nh):
+                            for j in range(i + 1, nh):
+                                if _wide_pts(held[i], held[j], e, width):
+                                    ok_all = False
+                                    break
+                            if not ok_all:
+                                break
+                        if not ok_all:
+                            break
+                t_move = tb[min(B + 1, nb - 1)] - t_from
+                c = base + max(0.0, min_s - t_move)
+                if B < ncell and c < best[B]:
+                    best[B] = c
+            # the group's last point as the move's end (exactly there)
+            if ok_all:
+                e = pos[nb - 1]
+                fine = True
+                if nb - 1 - max(A, 0) <= _CELL_WINDOW:
+                    for i in range(nh):
+                        for j in range(i + 1, nh):
+                            if _wide_pts(held[i], held[j], e, width):
+                                fine = False
+                                break
+                        if not fine:
+                            break
+                if fine:
+                    c = base + max(0.0, min_s - (tb[nb - 1] - t_from))
+                    if c < final:
+                        final = c
+        out[g] = final if final < 1e299 else 0.0
+    return out
+
+
 def _moves(traj):
     ext = np.asarray(traj.extrude, bool)
     run = np.asarray(traj.run)
@@ -137,7 +275,7 @@ def time_breakdown(base, reduced, min_s: float) -> dict:
 
 
 def lower_bound(base, min_s: float, path_tol_m: float, rate_tol: float,
-                e_resolution_mm: float = 1e-5) -> dict:
+                e_resolution_mm: float = 1e-5, with_ends: bool = False) -> dict:
     m, L, _, run = _moves(base)
     f = np.asarray(base.feed_m_s, float)[m]
     e = np.asarray(base.e_per_m, float)[m]
@@ -190,8 +328,11 @@ def lower_bound(base, min_s: float, path_tol_m: float, rate_tol: float,
     glast = np.append(gfirst[1:] - 1, rows.size - 1)
     wander = _wander_extra(np.ascontiguousarray(xyz[rows]), t_pts, gfirst, glast,
                            2.0 * path_tol_m, min_s)
+    ends = _ends_extra(np.ascontiguousarray(xyz[rows]), t_pts, gfirst, glast,
+                       2.0 * path_tol_m, min_s) if with_ends else np.zeros(1)
     return {"at_feed_s": at_feed, "extra_groups_s": groups_only - at_feed,
             "extra_bound_s": with_curves - at_feed, "extra_wander_s": float(wander.sum()),
+            "extra_ends_s": float(ends.sum()),
             "groups": int(group[-1] + 1) if group.size else 0,
             "rate_jumps": int(jump.sum()), "sharp_corners": int(sharp.sum())}
 
@@ -216,14 +357,16 @@ def main() -> None:
     for f in a.gcode:
         res = plan_gcode(f, opts)
         lb = lower_bound(res.trajectory, ro.min_move_ms * 1e-3, ro.path_tol_mm * 1e-3,
-                         ro.rate_tol)
+                         ro.rate_tol, with_ends=True)
         cyc = res.timing.cycle_s if res.timing is not None else float("nan")
         print(f"{f}: cycle {cyc:.1f} s; at the feeds {lb['at_feed_s']:.1f} s; least extra "
               f"{lb['extra_groups_s']:.1f} s ({100 * lb['extra_groups_s'] / cyc:.2f} % of the "
               f"cycle) from {lb['rate_jumps']:,} rate jumps and {lb['sharp_corners']:,} sharp "
               f"corners, {lb['extra_bound_s']:.1f} s ({100 * lb['extra_bound_s'] / cyc:.2f} %) "
               f"with curves (estimate), {lb['extra_wander_s']:.1f} s "
-              f"({100 * lb['extra_wander_s'] / cyc:.2f} %) with the points' wander")
+              f"({100 * lb['extra_wander_s'] / cyc:.2f} %) with the points' wander, "
+              f"{lb['extra_ends_s']:.1f} s ({100 * lb['extra_ends_s'] / cyc:.2f} %) with the "
+              f"vertices within the tolerance of the path")
 
 
 if __name__ == "__main__":

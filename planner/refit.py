@@ -11,8 +11,9 @@ moves and one neighbouring move on either side no longer than three shortest mov
 where the kept target between two moves may go (`reduce._interior`): whole, and in pieces of
 about eight moves. Two fits are tried, and of every stretch the accepted polyline that takes
 least time is kept (a whole chain's where it beats the best of its pieces):
-- the chord fit with vertices off the path (planner/chord_fit.py, on pieces and whole chains):
-  each move as long as a line can hold the original points;
+- the chord fit with vertices off the path (planner/chord_fit.py, on pieces and whole chains,
+  from their start and from their end): each move as long as a line can hold the original
+  points;
 - equal steps (on pieces): the original polyline (every row of the orient stage, not only the
   kept ones) resampled at n equal steps of arc length, n the fewest that give moves of at
   least `min_move_s` at the stretch's feed, then one more at a time, then by bisection up to
@@ -199,12 +200,12 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
 
     # the chord fit with vertices off the path (planner/chord_fit.py), then equal steps
     fit = pending & (n_cur >= 2)
-    for first_mode in (0, 2):
+    for first_mode, backwards in ((0, False), (2, False), (0, True), (2, True)):
         if not fit.any():
             break
         act = np.flatnonzero(fit)
         n, g, xyz = _chord_fit(p, cs, ia[act], ib[act], path_tol_m, orient_tol_rad, rate_tol,
-                               e_resolution, first_mode)
+                               e_resolution, first_mode, backwards)
         held = n > 0
         if held.any():
             act, n = act[held], n[held]
@@ -264,24 +265,38 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
 
 
 def _chord_fit(p, cs, ia, ib, path_tol_m, orient_tol_rad, rate_tol, e_resolution,
-               first_mode: int):
-    """The off-path chord fit of every stretch (planner/chord_fit.py): moves per stretch (0
-    where no fit held) and the arc positions and positions of the inner vertices of those
-    that held, stretch by stretch."""
+               first_mode: int, backwards: bool = False):
+    """The off-path chord fit of every stretch (planner/chord_fit.py), from its start or
+    (`backwards`) from its end: moves per stretch (0 where no fit held) and the arc positions
+    and positions of the inner vertices of those that held, stretch by stretch, in path order."""
     from .chord_fit import _SUBSTEPS, fit_chains
-    cap = _SUBSTEPS * (ib - ia)               # a vertex at every place at most
+    M = p.xyz.shape[0]
+    xyz, quat, seg, e_per_m = p.xyz, p.quat, p.seg, p.e_per_m
+    a, b, arc = ia, ib, cs
+    if backwards:
+        # the path read from its end: row i is row M - 1 - i, segment i (rows i - 1 -> i) is
+        # the original segment M - i
+        xyz, quat = xyz[::-1].copy(), quat[::-1].copy()
+        seg = np.concatenate(([0.0], p.seg[::-1][:-1]))
+        e_per_m = np.concatenate(([0.0], p.e_per_m[::-1][:-1]))
+        arc = cs[-1] - cs[::-1]
+        a, b = M - 1 - ib, M - 1 - ia
+    cum_e = np.cumsum(e_per_m * seg) if backwards else p.cum_e
+    cap = _SUBSTEPS * (b - a)                 # a vertex at every place at most
     off = np.cumsum(cap) - cap
     out_s = np.zeros(int(cap.sum()))
     out_xyz = np.zeros((out_s.size, 3))
-    count = np.zeros(ia.size, np.int64)
-    fit_chains(p.xyz, p.quat, cs, p.seg, p.cum_e, p.e_per_m, ia.astype(np.int64),
-               ib.astype(np.int64), off.astype(np.int64), path_tol_m, orient_tol_rad, rate_tol,
-               p.short_m, e_resolution, _CENTRE_REACH * path_tol_m, first_mode, out_s, out_xyz,
-               count)
+    count = np.zeros(a.size, np.int64)
+    fit_chains(xyz, quat, arc, seg, cum_e, e_per_m, a.astype(np.int64), b.astype(np.int64),
+               off.astype(np.int64), path_tol_m, orient_tol_rad, rate_tol, p.short_m,
+               e_resolution, _CENTRE_REACH * path_tol_m, first_mode, out_s, out_xyz, count)
     held = count >= 0
     owner, j, _ = ragged(np.where(held, count, 0))
+    if backwards:                             # each stretch's vertices in path order
+        j = np.where(held, count, 0)[owner] - 1 - j
     pos = off[owner] + j
-    return np.where(held, count + 1, 0), out_s[pos], out_xyz[pos]
+    s_out = cs[-1] - out_s[pos] if backwards else out_s[pos]
+    return np.where(held, count + 1, 0), s_out, out_xyz[pos]
 
 
 def _spans(a: np.ndarray, b: np.ndarray):

@@ -448,3 +448,27 @@ def test_a_slowed_move_that_takes_longer_than_the_minimum_gets_a_higher_cap():
     t3 = np.cumsum([0.0, 0.2, 0.020, 0.020, 0.184])
     assert slowed_move_caps(untimed, Trajectory(**{**timed.__dict__, "t_s": t3}), full,
                             0.02) is None
+
+
+def test_the_chord_fit_read_from_the_end_gives_its_vertices_in_path_order():
+    """The fit runs from a chain's start and from its end (the chain's ends sit on the path and
+    cost the moves next to them length: which end starts matters); read backwards, its
+    vertices come back in path order at their own arc positions."""
+    from planner.reduce import _Path
+    from planner.refit import _chord_fit
+    R, step = 2.7e-3, 0.43e-3
+    ang = np.arange(0, 1.2 * np.pi, step / R)
+    arc = np.stack([R * np.cos(ang), R * np.sin(ang), np.zeros_like(ang)], 1)
+    p = _Path(_traj([arc], feed=0.04), short_m=0.02e-3)
+    cs = np.cumsum(p.seg)
+    ia, ib = np.array([0]), np.array([len(arc) - 1])
+    for backwards in (False, True):
+        n, g, xyz = _chord_fit(p, cs, ia, ib, 0.02e-3, np.radians(0.2), 0.01, 1e-5, 0,
+                               backwards)
+        assert n[0] >= 2 and g.size == n[0] - 1
+        assert np.all(np.diff(g) > 0) and g[0] > 0 and g[-1] < cs[-1]
+        # each vertex within the tolerance of the path at its own arc position
+        on = np.stack([np.interp(g, cs, arc[:, k]) for k in range(3)], 1)
+        assert np.linalg.norm(xyz - on, axis=1).max() <= 0.02e-3
+        # and off it: the curve is fit through the middle of its band
+        assert np.linalg.norm(xyz - on, axis=1).max() > 0.005e-3

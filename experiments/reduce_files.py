@@ -1,7 +1,7 @@
 """Point reduction on every sample G-code: targets, move rate, deviation, modules, cycle time
 against the same plan without reduction. Prints a markdown table.
 
-    python experiments/reduce_files.py [--data DIR] [--max-lines N]
+    python experiments/reduce_files.py [--data DIR] [--max-lines N] [--rate-tol F] [--only NAME ...]
 """
 from __future__ import annotations
 

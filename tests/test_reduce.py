@@ -2,9 +2,12 @@
 no move shorter than the minimum."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from planner.errors import InputError
 from planner.reduce import ReduceOptions, move_rate_stats, reduce_points
 from planner.trajectory import Trajectory
 
@@ -307,3 +310,165 @@ def test_travel_samples_turn_no_more_than_the_wrist_in_the_shortest_move():
     assert travel.travel_step_deg == pytest.approx(max(3.0, wrist * 0.02))
     _, off = timing_setup(cell, PlanOptions(reduce=ReduceOptions(enabled=False)))
     assert off.travel_step_deg == 3.0 and off.min_move_s == 0.0
+
+
+def test_a_looser_rate_tolerance_merges_across_rate_changes_it_allows():
+    """Filament per mm alternating by 3 % every 1 mm (an S4 / Open5x bead): at the default 1 %
+    every change is a target; `--rate-tol 0.05` merges the line into one move, with the
+    filament exact and every segment within 5 % of its move's rate."""
+    from planner.cli import build_parser, plan_options
+    x = np.linspace(0, 0.02, 201)
+    line = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    e = np.where((np.arange(x.size) // 10) % 2 == 1, 33.0 * 1.03, 33.0)
+    tr = _traj([line], e_rates=[e])
+    tight, rep_t = reduce_points(tr, ReduceOptions(min_move_ms=0))
+    assert len(tight) >= 20
+    args = build_parser().parse_args(["plan", "x.gcode", "--rate-tol", "0.05"])
+    opts = plan_options(args).reduce
+    assert opts.rate_tol == 0.05
+    loose, rep = reduce_points(tr, replace(opts, min_move_ms=0))
+    assert len(loose) == 2 and 0.01 < rep.max_rate_dev <= 0.05
+    assert np.allclose(_filament(loose), _filament(tr), rtol=1e-12)
+    with pytest.raises(InputError, match="--rate-tol"):
+        ReduceOptions(rate_tol=-0.1).validate()
+
+
+def _covering_rates(orig, e_orig, out):
+    """Filament per mm of every original segment against each written move it overlaps, by
+    arc position along the original path (the written vertices' arc positions come from their
+    nearest point on the original path)."""
+    seg = np.linalg.norm(np.diff(orig, axis=0), axis=1)
+    cs = np.r_[0, np.cumsum(seg)]
+    # arc position of each written vertex: its projection on the nearest original segment
+    a, d = orig[:-1], np.diff(orig, axis=0)
+    v = out.xyz_m
+    t = np.clip(np.einsum("pkj,kj->pk", v[:, None] - a[None], d) / np.einsum("kj,kj->k", d, d),
+                0, 1)
+    dist = np.linalg.norm(v[:, None] - (a[None] + t[..., None] * d[None]), axis=2)
+    k = dist.argmin(axis=1)
+    s = cs[k] + t[np.arange(len(v)), k] * seg[k]
+    rel = []
+    for i in range(1, len(v)):
+        for j in np.flatnonzero((cs[1:] > s[i - 1] + 1e-12) & (cs[:-1] < s[i] - 1e-12)):
+            if seg[j] >= 0.02e-3:
+                rel.append(abs(e_orig[j + 1] - out.e_per_m[i]) / abs(out.e_per_m[i]))
+    return np.array(rel)
+
+
+def test_a_curve_too_tight_for_targets_on_it_is_fit_with_vertices_off_the_path():
+    """A 2.7 mm radius curve sliced into 0.43 mm chords at 40 mm/s (10.75 ms a move), its points
+    wandering 4 um: a 20 ms move is 0.8 mm, and a chord with both ends on the curve stays within
+    0.02 mm only up to sqrt(8 r tol) = 0.66 mm, so targets on the path must slow the curve. A
+    polyline through the middle of the points' band (vertices outside the curve, chords'
+    middles inside) may be 4 sqrt(r tol) = 0.93 mm: the fit's moves hold the feed. Checked
+    independently: every original point within the tolerance of the written polyline, every
+    written vertex within it of the original one, filament exact and per mm within 1 %."""
+    R, step = 2.7e-3, 0.43e-3
+    ang = np.arange(0, 1.2 * np.pi, step / R)
+    arc = np.stack([R * np.cos(ang), R * np.sin(ang), np.zeros_like(ang)], 1)
+    rng = np.random.default_rng(7)
+    arc[1:-1, :2] += rng.uniform(-4e-6, 4e-6, (len(arc) - 2, 2))
+    tr = _traj([arc], feed=0.04)
+    tr = Trajectory(**{**tr.__dict__, "q_rad": np.hstack((arc, np.zeros((len(arc), 3))))})
+    plain, rep0 = reduce_points(tr)
+    out, rep = reduce_points(tr, fk=_gantry_fk)
+    seg = np.r_[0, np.linalg.norm(np.diff(out.xyz_m, axis=0), axis=1)]
+    seg0 = np.r_[0, np.linalg.norm(np.diff(plain.xyz_m, axis=0), axis=1)]
+    # on the path the curve stays slowed; off it, every move but near the ends lasts 20 ms
+    assert rep0.short_moves_slowed > 0.8 * (len(plain) - 1)
+    assert rep.refit_stretches >= 1
+    # slowed: at most the moves next to the run's ends, which stay on the path
+    assert rep.short_moves_slowed <= 3
+    t, t0 = np.sum(seg[1:] / out.feed_m_s[1:]), np.sum(seg0[1:] / plain.feed_m_s[1:])
+    t_feed = np.sum(np.linalg.norm(np.diff(arc, axis=0), axis=1)) / 0.04
+    assert t - t_feed < 0.2 * (t0 - t_feed)
+    # the vertices are off the path: farther than the on-path refit would put them
+    assert _dist_to_polyline(out.xyz_m, arc).max() > 0.005e-3
+    # the written path: every original point within the tolerance of it and every vertex
+    # within it of the original path; the report's deviation is the larger of the two
+    d_pts = _dist_to_polyline(arc, out.xyz_m).max()
+    d_vtx = _dist_to_polyline(out.xyz_m, arc).max()
+    assert d_pts <= 0.02e-3 + 1e-12 and d_vtx <= 0.02e-3 + 1e-12
+    assert rep.max_path_dev_mm == pytest.approx(max(d_pts, d_vtx) * 1e3, abs=1e-6)
+    # joints and poses agree, run ends stay, the filament is exact and per mm within 1 %
+    assert np.allclose(_gantry_fk(out.q_rad)[0], out.xyz_m, atol=1e-12)
+    assert np.array_equal(out.xyz_m[[0, -1]], arc[[0, -1]])
+    assert np.allclose(_filament(out), _filament(tr), rtol=1e-12)
+    assert _covering_rates(arc, tr.e_per_m, out).max() <= 0.01 + 1e-9
+    assert np.all(np.diff(out.source_row) > 0)
+
+
+def test_off_path_vertices_get_the_joints_of_their_pose_on_a_six_axis_robot():
+    """The joints of a vertex off the path: Newton on the forward kinematics from the joints
+    interpolated on the path; the pose they give is the vertex to nanometres."""
+    from planner.pipeline import load_cell, tcp_fk
+    from planner.refit import _pose_ik, _rot_err
+    cell = load_cell(None)
+    fk = lambda q: tcp_fk(cell, q)  # noqa: E731
+    rng = np.random.default_rng(3)
+    q0 = np.array([0.1, 0.3, 0.2, 0.05, 0.9, -0.2]) + rng.uniform(-0.05, 0.05, (50, 6))
+    x0, r0 = fk(q0)
+    want = x0 + rng.uniform(-2e-5, 2e-5, x0.shape)          # 0.02 mm off
+    q = _pose_ik(fk, q0, want, r0)
+    x, r = fk(q)
+    assert np.abs(x - want).max() < 1e-9
+    assert np.abs(_rot_err(r, r0)).max() < 1e-9
+    assert np.abs(q - q0).max() < 1e-3
+
+
+def test_a_slowed_move_that_takes_longer_than_the_minimum_gets_a_higher_cap():
+    """The second timing pass: a move the reduction capped to last 20 ms that the timed plan
+    takes 30 ms over (it accelerates into it below the cap) gets its cap raised by 30 / 20,
+    never above the G-code's feed for it; a move it then makes too fast gets its cap back."""
+    from planner.reduce import slowed_move_caps, undo_too_fast
+    x = np.array([0.0, 10.0, 10.4, 10.8, 20.0]) * 1e-3       # 0.4 mm moves between lines
+    pts = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    full = _traj([pts], feed=0.05)
+    feed = np.array([0.05, 0.05, 0.02, 0.02, 0.05])            # 0.4 mm / 20 ms = 20 mm/s
+    untimed = Trajectory(**{**full.__dict__, "feed_m_s": feed})
+    full = Trajectory(**{**full.__dict__, "feed_m_s": np.array([0.05, 0.05, 0.05, 0.025, 0.05])})
+    t = np.cumsum([0.0, 0.2, 0.030, 0.0203, 0.184])
+    timed = Trajectory(**{**untimed.__dict__, "t_s": t, "v_m_s": np.zeros(5),
+                          "e_rate_mm_s": np.zeros(5)})
+    raised = slowed_move_caps(untimed, timed, full, 0.02)
+    # the 30 ms move: 20 mm/s x 1.5; the 20.3 ms one is within the 2 % slack and stays; lines
+    # (not capped) stay
+    assert raised[2] == pytest.approx(0.03) and raised[3] == 0.02
+    assert np.array_equal(raised[[0, 1, 4]], feed[[0, 1, 4]])
+    # the G-code's feed bounds the raise
+    slow_full = Trajectory(**{**full.__dict__, "feed_m_s": np.array([0.05, 0.05, 0.024, 0.05,
+                                                                      0.05])})
+    assert slowed_move_caps(untimed, timed, slow_full, 0.02)[2] == pytest.approx(0.024)
+    # after the pass the raised move lasts 18 ms: its cap goes back
+    t2 = np.cumsum([0.0, 0.2, 0.018, 0.0203, 0.184])
+    timed2 = Trajectory(**{**timed.__dict__, "t_s": t2})
+    back = undo_too_fast(untimed, timed2, raised, feed, 0.02)
+    assert np.array_equal(back, feed)
+    # nothing to gain: None
+    t3 = np.cumsum([0.0, 0.2, 0.020, 0.020, 0.184])
+    assert slowed_move_caps(untimed, Trajectory(**{**timed.__dict__, "t_s": t3}), full,
+                            0.02) is None
+
+
+def test_the_chord_fit_read_from_the_end_gives_its_vertices_in_path_order():
+    """The fit runs from a chain's start and from its end (the chain's ends sit on the path and
+    cost the moves next to them length: which end starts matters); read backwards, its
+    vertices come back in path order at their own arc positions."""
+    from planner.reduce import _Path
+    from planner.refit import _chord_fit
+    R, step = 2.7e-3, 0.43e-3
+    ang = np.arange(0, 1.2 * np.pi, step / R)
+    arc = np.stack([R * np.cos(ang), R * np.sin(ang), np.zeros_like(ang)], 1)
+    p = _Path(_traj([arc], feed=0.04), short_m=0.02e-3)
+    cs = np.cumsum(p.seg)
+    ia, ib = np.array([0]), np.array([len(arc) - 1])
+    for backwards in (False, True):
+        n, g, xyz = _chord_fit(p, cs, ia, ib, 0.02e-3, np.radians(0.2), 0.01, 1e-5, 0,
+                               backwards)
+        assert n[0] >= 2 and g.size == n[0] - 1
+        assert np.all(np.diff(g) > 0) and g[0] > 0 and g[-1] < cs[-1]
+        # each vertex within the tolerance of the path at its own arc position
+        on = np.stack([np.interp(g, cs, arc[:, k]) for k in range(3)], 1)
+        assert np.linalg.norm(xyz - on, axis=1).max() <= 0.02e-3
+        # and off it: the curve is fit through the middle of its band
+        assert np.linalg.norm(xyz - on, axis=1).max() > 0.005e-3

@@ -41,7 +41,9 @@ def plan(gcode: Path, extra: list[str]) -> dict:
                               - before.ru_stime, 1)}
         reports = list(Path(out).glob("*_report.json"))
         if r.returncode not in (0, 3) or not reports:
-            row["error"] = (r.stderr.strip().splitlines() or [""])[-1][:160]
+            # the message names the file by its path here: the table names it by the data folder
+            msg = (r.stderr.strip().splitlines() or [""])[-1]
+            row["error"] = msg.replace(str(gcode), gcode.name)[:160]
             return row
         rep = json.loads(reports[0].read_text())
         c = (rep.get("metrics") or {}).get("collision") or {}

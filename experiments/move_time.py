@@ -105,6 +105,16 @@ def _wide_pts(a, b, c, width):
 
 
 @njit(cache=True)
+def _wide_with(held, nh, c, width):
+    """Whether a triangle of c with any two of the first nh held points is too wide."""
+    for i in range(nh):
+        for j in range(i + 1, nh):
+            if _wide_pts(held[i], held[j], c, width):
+                return True
+    return False
+
+
+@njit(cache=True)
 def _ends_extra(xyz, t_seg, group_first, group_last, width, min_s):
     """Least extra time per group (as `_wander_extra`) when every vertex of a program also lies
     within the tolerance of the original path, as the reducer's rules ask (a kept point is on
@@ -179,27 +189,14 @@ def _ends_extra(xyz, t_seg, group_first, group_last, width, min_s):
                         pt = pos[end_b]
                         # the point itself is at boundary end_b: add it to the held set after
                         # checking its triangles with two held ones
-                        for i in range(nh):
-                            for j in range(i + 1, nh):
-                                if _wide_pts(held[i], held[j], pt, width):
-                                    ok_all = False
-                                    break
-                            if not ok_all:
-                                break
-                        if not ok_all:
+                        if _wide_with(held, nh, pt, width):
+                            ok_all = False
                             break
                         held[nh] = pt
                         nh += 1
                     else:
-                        e = pos[end_b]
-                        for i in range(nh):
-                            for j in range(i + 1, nh):
-                                if _wide_pts(held[i], held[j], e, width):
-                                    ok_all = False
-                                    break
-                            if not ok_all:
-                                break
-                        if not ok_all:
+                        if _wide_with(held, nh, pos[end_b], width):
+                            ok_all = False
                             break
                 t_move = tb[min(B + 1, nb - 1)] - t_from
                 c = base + max(0.0, min_s - t_move)
@@ -210,13 +207,7 @@ def _ends_extra(xyz, t_seg, group_first, group_last, width, min_s):
                 e = pos[nb - 1]
                 fine = True
                 if nb - 1 - max(A, 0) <= _CELL_WINDOW:
-                    for i in range(nh):
-                        for j in range(i + 1, nh):
-                            if _wide_pts(held[i], held[j], e, width):
-                                fine = False
-                                break
-                        if not fine:
-                            break
+                    fine = not _wide_with(held, nh, e, width)
                 if fine:
                     c = base + max(0.0, min_s - (tb[nb - 1] - t_from))
                     if c < final:

@@ -32,7 +32,9 @@ _BAND = 0.97            # share of the tolerance the turn plans with (the rest: 
 
 
 @njit(cache=True, error_model="numpy")
-def _slerp1(a, b, f):
+def _slerp_weights(a, b, f):
+    """Weights (wa, wb) of unit quaternions a and b in their slerp at f, the shorter way round
+    (wb carries the sign that turns b to a's side)."""
     d = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
     s = 1.0
     if d < 0.0:
@@ -46,10 +48,16 @@ def _slerp1(a, b, f):
         wa, wb = 1.0 - f, f
     else:
         wa, wb = np.sin((1.0 - f) * om) / so, np.sin(f * om) / so
+    return wa, wb * s
+
+
+@njit(cache=True, error_model="numpy")
+def _slerp1(a, b, f):
+    wa, wb = _slerp_weights(a, b, f)
     out = np.empty(4)
     n = 0.0
     for i in range(4):
-        out[i] = wa * a[i] + wb * s * b[i]
+        out[i] = wa * a[i] + wb * b[i]
         n += out[i] * out[i]
     n = np.sqrt(n)
     for i in range(4):
@@ -61,20 +69,7 @@ def _slerp1(a, b, f):
 def _axis_off(qk, qa, qb, f):
     """Angle between the tool z axis of unit quaternion qk (w, x, y, z) and that of
     slerp(qa, qb, f), in scalars (this runs for every point of every line tried)."""
-    d = qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3]
-    s = 1.0
-    if d < 0.0:
-        s = -1.0
-        d = -d
-    if d > 1.0:
-        d = 1.0
-    om = np.arccos(d)
-    so = np.sin(om)
-    if so < 1e-6:
-        wa, wb = 1.0 - f, f
-    else:
-        wa, wb = np.sin((1.0 - f) * om) / so, np.sin(f * om) / so
-    wb *= s
+    wa, wb = _slerp_weights(qa, qb, f)
     w = wa * qa[0] + wb * qb[0]
     x = wa * qa[1] + wb * qb[1]
     y = wa * qa[2] + wb * qb[2]

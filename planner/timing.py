@@ -590,24 +590,38 @@ def _piece_cause(piece: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # the reachability solver, all runs at once
 
-def _ab(gr: _Grid, gl: np.ndarray, grr: np.ndarray, acc, tcp_acc):
+_AB_BLOCK = 1 << 17      # stages per block of _ab's temporaries (a dozen (n, 12) arrays)
+
+
+def _ab(gr: _Grid, gl: np.ndarray, grr: np.ndarray, acc, tcp_acc,
+        rows: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """alpha = 1 + 2 delta m and rho = 2 delta r of the 13 slabs of stages (left gl, right grr).
 
     A joint slab with |a| below _EPS_A is taken with a = _EPS_A: its pieces then reproduce the
-    pure x bound A/|b| (already in the cap) instead of needing a mask.
+    pure x bound A/|b| (already in the cap) instead of needing a mask. `rows` > len(gl) appends
+    identity stages (alpha 1, rho 0). Computed in blocks: on a million-point path the
+    temporaries of one pass over every stage were the plan's peak memory.
     """
-    d2 = 2.0 * gr.delta[gl][:, None]
-    c = gr.c[gl]
-    a = np.concatenate((gr.qp[gl], gr.qp[grr] + d2 * c), axis=1)
-    a = np.where(np.abs(a) < _EPS_A, _EPS_A, a)
-    inv = 1.0 / a
-    cc = np.concatenate((c, c), axis=1)
-    alpha = np.empty((a.shape[0], 13))
-    rho = np.empty((a.shape[0], 13))
-    alpha[:, 0] = 1.0
-    rho[:, 0] = d2[:, 0] * tcp_acc
-    alpha[:, 1:] = 1.0 - d2 * cc * inv
-    rho[:, 1:] = d2 * np.concatenate((acc, acc)) * np.abs(inv)
+    n = len(gl)
+    rows = n if rows is None else rows
+    alpha = np.empty((rows, 13))
+    rho = np.empty((rows, 13))
+    alpha[n:] = 1.0
+    rho[n:] = 0.0
+    acc2 = np.concatenate((acc, acc))
+    for i0 in range(0, n, _AB_BLOCK):
+        l, r = gl[i0:i0 + _AB_BLOCK], grr[i0:i0 + _AB_BLOCK]
+        out = slice(i0, i0 + len(l))
+        d2 = 2.0 * gr.delta[l][:, None]
+        c = gr.c[l]
+        a = np.concatenate((gr.qp[l], gr.qp[r] + d2 * c), axis=1)
+        a = np.where(np.abs(a) < _EPS_A, _EPS_A, a)
+        inv = 1.0 / a
+        cc = np.concatenate((c, c), axis=1)
+        alpha[out, 0] = 1.0
+        rho[out, 0] = d2[:, 0] * tcp_acc
+        alpha[out, 1:] = 1.0 - d2 * cc * inv
+        rho[out, 1:] = d2 * acc2 * np.abs(inv)
     return alpha, rho
 
 
@@ -622,17 +636,11 @@ def _solve_batched(gr: _Grid, cap: np.ndarray, x_start: float, acc, tcp_acc,
     n_iv = gr.run_g1 - gr.run_g0
     L = int(min(chunk, max(1, n_iv.max())))
     n_ch = -(-n_iv // L)
-    ext = lambda arr, val: np.concatenate((arr, np.full((1,) + arr.shape[1:], val)))
-    grd = _Grid(ext(gr.s, 0.0), ext(gr.run, -1), ext(gr.seg, -1), ext(gr.qp, 1.0), ext(gr.c, 0.0),
-                ext(gr.delta, 0.0), ext(gr.has_iv, False), gr.knot_g, gr.run_g0, gr.run_g1,
-                ext(gr.part, 3))
-    capd = ext(cap, _BIG)
+    capd = np.append(cap, _BIG)
     # alpha, rho of every stage once (stage g: interval from point g to g + 1; identity rows at
     # run ends and for the dummy point)
     nxt = np.where(gr.has_iv, np.minimum(np.arange(G) + 1, G - 1), np.arange(G))
-    alpha, rho = _ab(grd, np.arange(G), nxt, acc, tcp_acc)
-    alpha = ext(alpha, 1.0)
-    rho = ext(rho, 0.0)
+    alpha, rho = _ab(gr, np.arange(G), nxt, acc, tcp_acc, rows=G + 1)
     hi = np.empty(G)
     xs = np.empty(G)
     grp = np.cumsum(n_ch) // group_chunks

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # target points -> (side mm, non-planar top layers); about 5 x side^2 points per top layer
 PARTS = {10_000: (28.0, 2), 100_000: (70.0, 4), 1_000_000: (150.0, 9)}
 BAR_S, BAR_GB, BAR_RATIO = 90.0, 4.0, 1.3
-STAGES = ("cell", "read", "normals", "orient", "timing", "rapid", "export")
+STAGES = ("cell", "read", "normals", "orient", "reduce", "collision", "timing", "rapid", "export")
 
 
 def part_for(target: int) -> tuple[float, int]:
@@ -100,6 +100,7 @@ def child(gcode: str, outdir: str, profile_out: str | None) -> None:
         stage_s = dict(res.stage_s)
         stage_s["export"] = (t2 - t1) - stage_s.get("rapid", 0.0)
         # the stage that ends at a mark: before "read" is the cell, before "normals" the read...
+        # (reduce and collision ask for no progress bar: their CPU and peak count in "orient")
         ends = {"read": "cell", "normals": "read", "orient": "normals", "timing": "orient",
                 "write": "timing" if res.timing is not None else "orient", "end": "write"}
         peak_by_stage = {ends[m[0]]: m[1] for m in marks}

@@ -350,7 +350,8 @@ def repair(cell, lim, q: np.ndarray, xyz_m: np.ndarray, axis_ref: np.ndarray,
             """Points of a candidate that fail a check: joints missing, pose not exact, axis
             outside the cone, a margin worse than before (where it was not already negative),
             or, densified from knots, either end of a step where a joint moves much faster than
-            the knots move it per point on average (IK between knots can swing the wrist)."""
+            its share of the knots' motion (`steps_too_fast`: IK between knots can swing the
+            wrist)."""
             bad = ~np.isfinite(qn).all(axis=1)
             if bad.all():
                 return bad

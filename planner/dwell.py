@@ -26,9 +26,6 @@ from .timing import TimingReport
 from .toolpath import Toolpath
 from .trajectory import Trajectory
 
-_ROW_FIELDS = ("xyz_m", "quat_wxyz", "normal", "tilt_deg", "q_rad", "extrude", "layer", "run",
-               "feed_m_s", "e_per_m", "source_row", "branch", "unreachable")
-
 
 def standing_seconds(tp: Toolpath, traj: Trajectory) -> np.ndarray | None:
     """(N,) seconds the robot stands at Toolpath row r (r a source row of `traj`, the untimed
@@ -74,11 +71,11 @@ def split_runs(traj: Trajectory, stand: np.ndarray | None) -> Trajectory:
     idx = np.repeat(np.arange(M), 1 + inside)
     copy = np.zeros(idx.size, bool)
     copy[np.flatnonzero(np.diff(idx) == 0) + 1] = True      # the second of each repeated row
-    fields = {k: np.asarray(getattr(traj, k))[idx] for k in _ROW_FIELDS}
-    fields["extrude"][copy] = False
-    fields["e_per_m"][copy] = 0.0
+    out = traj.take(idx)
+    out.extrude[copy] = False
+    out.e_per_m[copy] = 0.0
     # the rest of each cut run gets a run id of its own (the copy, a start point, has -1)
-    new_run = fields["run"].astype(np.int64)
+    new_run = out.run.astype(np.int64)
     base = int(run.max()) + 1
     cut = np.flatnonzero(copy)
     tail_id = np.full(idx.size, -1, np.int64)
@@ -88,8 +85,7 @@ def split_runs(traj: Trajectory, stand: np.ndarray | None) -> Trajectory:
         tail_id[j:stop] = base + i
     new_run = np.where(tail_id >= 0, tail_id, new_run)
     new_run[copy] = -1
-    fields["run"] = new_run.astype(np.asarray(traj.run).dtype)
-    return replace(traj, **fields)
+    return replace(out, run=new_run.astype(np.asarray(traj.run).dtype))
 
 
 def insert_waits(traj: Trajectory, timing: TimingReport,
@@ -104,17 +100,12 @@ def insert_waits(traj: Trajectory, timing: TimingReport,
     idx = np.repeat(np.arange(M), 1 + wait)
     copy = np.zeros(idx.size, bool)
     copy[np.flatnonzero(np.diff(idx) == 0) + 1] = True
-    fields = {k: np.asarray(getattr(traj, k))[idx] for k in _ROW_FIELDS}
-    fields["extrude"][copy] = False
-    fields["run"][copy] = -1
-    fields["source_row"][copy] = -1
-    fields["e_per_m"][copy] = 0.0
-    fields["feed_m_s"][copy] = 0.0
+    rows = traj.take(idx)
+    for name, value in (("extrude", False), ("run", -1), ("source_row", -1), ("e_per_m", 0.0),
+                        ("feed_m_s", 0.0), ("v_m_s", 0.0), ("e_rate_mm_s", 0.0)):
+        getattr(rows, name)[copy] = value
     d = np.where(copy, secs[idx], 0.0)
-    t = np.asarray(traj.t_s, float)[idx] + np.cumsum(d)
-    v = np.where(copy, 0.0, np.asarray(traj.v_m_s, float)[idx])
-    e = np.where(copy, 0.0, np.asarray(traj.e_rate_mm_s, float)[idx])
-    out = Trajectory(**fields, t_s=t, v_m_s=v, e_rate_mm_s=e, dwell_s=d)
+    out = replace(rows, t_s=rows.t_s + np.cumsum(d), dwell_s=d)
     total = float(d.sum())
     rep = replace(timing, cycle_s=timing.cycle_s + total, dwell_s=timing.dwell_s + total)
     return out, rep

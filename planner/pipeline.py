@@ -419,12 +419,8 @@ def _standstill_actions(traj: Trajectory, tp: Toolpath, timing: TimingReport,
 
 def _untimed(traj: Trajectory) -> Trajectory:
     """The extrusion rows of a timed trajectory, as the orientation stage gave them."""
-    keep = traj.source_row >= 0
-    fields = {k: getattr(traj, k)[keep] for k in ("xyz_m", "quat_wxyz", "normal", "tilt_deg",
-                                                  "q_rad", "extrude", "layer", "run", "feed_m_s",
-                                                  "e_per_m", "source_row", "branch",
-                                                  "unreachable")}
-    return Trajectory(**fields)
+    return replace(traj.take(traj.source_row >= 0), t_s=None, v_m_s=None, e_rate_mm_s=None,
+                   dwell_s=None)
 
 
 def _final_clearance(traj, cell, opts, crep, part, clear=None):

@@ -471,11 +471,7 @@ def thin_travel(traj: Trajectory, min_move_s: float,
     idx = np.flatnonzero(keep)
     if idx.size == M:
         return traj, idx
-    fields = {name: np.asarray(getattr(traj, name))[idx] for name in (
-        "xyz_m", "quat_wxyz", "normal", "tilt_deg", "q_rad", "extrude", "layer", "run",
-        "feed_m_s", "e_per_m", "source_row", "branch", "unreachable", "t_s", "v_m_s",
-        "e_rate_mm_s")}
-    return replace(traj, **fields), idx
+    return traj.take(idx), idx
 
 
 SLOWED_SLACK = 0.02    # a slowed move lasting this much over the minimum gets a higher cap

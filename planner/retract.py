@@ -182,14 +182,8 @@ def primes_as_standstill(traj: Trajectory, tp: Toolpath) -> tuple[Trajectory, in
     drop = np.zeros(len(traj), bool)
     drop[:-1] = ~ext[:-1] & ~ext[1:] & (conv[:-1] | conv[1:]) & gap
     keep = ~drop
-    fields = {}
-    for name in ("xyz_m", "quat_wxyz", "normal", "tilt_deg", "q_rad", "layer", "feed_m_s",
-                 "source_row", "branch", "unreachable"):
-        fields[name] = np.asarray(getattr(traj, name))[keep]
-    fields["extrude"] = ext[keep]
-    fields["run"] = run[keep]
-    fields["e_per_m"] = np.where(conv, 0.0, np.asarray(traj.e_per_m, float))[keep]
-    return replace(traj, **fields), n
+    e_per_m = np.where(conv, 0.0, np.asarray(traj.e_per_m, float))
+    return replace(traj.take(keep), extrude=ext[keep], run=run[keep], e_per_m=e_per_m[keep]), n
 
 
 def stand_rows(traj: Trajectory, tp: Toolpath) -> np.ndarray:
@@ -258,6 +252,8 @@ def add_standstill_actions(traj: Trajectory, tp: Toolpath,
     fields["t_s"] = np.insert(t_shifted, pos, t_shifted[at] + dur[at])
     fields["e_rate_mm_s"] = np.insert(np.asarray(traj.e_rate_mm_s, float), pos,
                                       amount[at] / dur[at])
+    if traj.dwell_s is not None:        # a G4's wait stays on its own standstill row
+        fields["dwell_s"] = np.insert(np.asarray(traj.dwell_s, float), pos, 0.0)
     out = replace(traj, **fields)
     back = amount[at] < 0
     rep = ActionReport(retracts=int(back.sum()), primes=int((~back & (amount[at] > 0)).sum()),

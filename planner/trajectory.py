@@ -7,7 +7,7 @@ from point i-1.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -59,3 +59,9 @@ class Trajectory:
 
     def with_timing(self, **changes) -> "Trajectory":
         return replace(self, **changes)
+
+    def take(self, idx) -> "Trajectory":
+        """The rows `idx` (indices, repeats allowed, or a mask) with every per-row field, the
+        timing fields and `dwell_s` included where they are set."""
+        return replace(self, **{f.name: np.asarray(getattr(self, f.name))[idx]
+                                for f in fields(self) if getattr(self, f.name) is not None})

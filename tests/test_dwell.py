@@ -127,3 +127,20 @@ def test_dwells_before_the_first_move_and_after_the_last(tmp_path):
     assert tr.extrude[w[0] + 1] and w[1] > np.flatnonzero(tr.extrude)[-1]
     assert res.timing.dwell_s == pytest.approx(6.0)
     assert res.timing.cycle_s == pytest.approx(float(tr.t_s[-1] - tr.t_s[0]))
+
+
+def test_dwells_stay_on_their_rows_where_the_gcode_also_retracts(tmp_path):
+    """Retract standstills inserted after the waits (planner/retract.py) and thinned travel
+    samples (planner/reduce.py) keep `dwell_s` row for row with the trajectory: each wait still
+    lasts its dwell after the standstill it copies."""
+    g = tmp_path / "retract.gcode"
+    g.write_text(HEAD + LAYER0 + "G4 P800 ; mid-bead\n" + REST0 + "G1 E2.15 F2400 ; retract\n"
+                 + LAYER1 + "G4 S2 ; cooling\n" + REST1)
+    res = plan_gcode(g)
+    tr = res.trajectory
+    assert res.actions.retracts == 1
+    assert len(tr.dwell_s) == len(tr)
+    w = np.flatnonzero(tr.dwell_s > 0)
+    assert tr.dwell_s[w].tolist() == pytest.approx([0.8, 2.0])
+    assert np.diff(tr.t_s)[w - 1] == pytest.approx([0.8, 2.0], abs=1e-9)
+    assert np.array_equal(tr.xyz_m[w], tr.xyz_m[w - 1]) and np.all(tr.v_m_s[w] == 0)

@@ -299,6 +299,10 @@ def test_travel_samples_are_thinned_to_the_shortest_move_where_the_joints_allow(
         assert np.abs(q[j] - q[a] - f * (q[b] - q[a])).max() <= TRAVEL_JOINT_TOL_RAD + 1e-15
     assert len(kept2) > len(kept)
     assert thin_travel(straight, 0.0)[0] is straight
+    # a G4's waits (`dwell_s`) go with their rows
+    waits = replace(straight, dwell_s=np.where(np.arange(len(straight)) == 2, 0.5, 0.0))
+    out3, kept3 = thin_travel(waits, 0.02)
+    assert len(out3.dwell_s) == len(out3) and np.array_equal(out3.dwell_s, waits.dwell_s[kept3])
 
 
 def test_travel_samples_turn_no_more_than_the_wrist_in_the_shortest_move():

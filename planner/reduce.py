@@ -101,11 +101,8 @@ def _interior(traj: Trajectory) -> np.ndarray:
 def _spans(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows strictly between a and b for every pair (b - a >= 2), the pair each belongs to, and
     where each pair's rows start."""
-    cnt = b - a - 1
-    owner = np.repeat(np.arange(a.size), cnt)
-    start = np.cumsum(cnt) - cnt
-    rows = np.arange(owner.size) - start[owner] + a[owner] + 1
-    return rows, owner, start
+    owner, j, start = ragged(b - a - 1)
+    return j + a[owner] + 1, owner, start
 
 
 def _tool_z(q: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .poses import spun, toward
-from .reorient import _turn_deg, measure_states
+from .reorient import _turn_deg, least_cost_path, measure_states
 
 
 @dataclass(frozen=True)
@@ -149,22 +149,13 @@ def _sequence(Rc, qn, node, s_mm, o: LessenOptions) -> np.ndarray:
     """Dynamic programming over one window: the state per row of least total cost (node costs
     plus turning), every step within the turn and joint bounds; own-to-own always allowed (the
     plan as it was)."""
-    K, M = node.shape
-    cost = node[0].copy()
-    back = np.zeros((K, M), np.int64)
-    for k in range(1, K):
+    def step(k):
         turn = _turn_deg(Rc[k - 1], Rc[k])
         reach = o.turn_free_deg + o.turn_deg_per_mm * max(s_mm[k] - s_mm[k - 1], 0.0)
         jump = np.degrees(np.nan_to_num(np.abs(qn[k - 1][:, None, :] - qn[k][None, :, :]),
                                         nan=1e9)).max(axis=2)
-        step = np.where((turn <= reach) & (jump <= o.joint_step_deg),
-                        o.turn_weight_per_deg2 * turn * turn, np.inf)
-        step[0, 0] = 0.0
-        total = cost[:, None] + step
-        back[k] = np.argmin(total, axis=0)
-        cost = total[back[k], np.arange(M)] + node[k]
-    pick = np.zeros(K, np.int64)
-    pick[-1] = int(np.argmin(cost))
-    for k in range(K - 1, 0, -1):
-        pick[k - 1] = back[k, pick[k]]
-    return pick
+        out = np.where((turn <= reach) & (jump <= o.joint_step_deg),
+                       o.turn_weight_per_deg2 * turn * turn, np.inf)
+        out[0, 0] = 0.0
+        return out
+    return least_cost_path(node, step)

@@ -243,6 +243,26 @@ def _search(rows, at, core, free_ends, traj, R, q, d, ideal, s_mm, limit_m, max_
     return _sequence(states, rows, core, free_ends, ideal, s_mm, o), states, tried
 
 
+def least_cost_path(node: list, step) -> np.ndarray | None:
+    """Dynamic programming along rows: node[k] (M_k,) the cost of each state of row k, step(k)
+    (M_{k-1}, M_k) the cost of going from row k-1's states to row k's (inf: not allowed). The
+    state per row of least total cost, or None when every sequence is refused."""
+    cost = node[0]
+    back = []
+    for k in range(1, len(node)):
+        total = cost[:, None] + step(k)
+        arg = np.argmin(total, axis=0)
+        back.append(arg)
+        cost = total[arg, np.arange(total.shape[1])] + node[k]
+        if not np.isfinite(cost).any():
+            return None
+    pick = np.zeros(len(node), np.int64)
+    pick[-1] = int(np.argmin(cost))
+    for k in range(len(node) - 1, 0, -1):
+        pick[k - 1] = back[k - 1][pick[k]]
+    return pick
+
+
 def _sequence(states, rows, core, free_ends, ideal, s_mm, o: ReorientOptions):
     """The DP over the clearing states of every row: (R, quat, q, d, changed) or None."""
     K = len(rows)
@@ -265,24 +285,15 @@ def _sequence(states, rows, core, free_ends, ideal, s_mm, o: ReorientOptions):
                               np.argsort(-states[k][3], kind="stable")[:h])
             states[k] = tuple(x[keep] for x in states[k])
             dev[k] = dev[k][keep]
-    cost = dev[0]
-    back = []
-    for k in range(1, K):
+
+    def step(k):
         a, b = states[k - 1], states[k]
         turn = _turn_deg(a[0], b[0])
-        step = max(s_mm[rows[k]] - s_mm[rows[k - 1]], 0.0)
-        reach = o.turn_free_deg + o.turn_deg_per_mm * step
+        reach = o.turn_free_deg + o.turn_deg_per_mm * max(s_mm[rows[k]] - s_mm[rows[k - 1]], 0.0)
         jump = np.degrees(np.abs(a[2][:, None, :] - b[2][None, :, :]).max(axis=2))
-        allowed = (turn <= reach) & (jump <= o.joint_step_deg)
-        total = cost[:, None] + np.where(allowed, turn * turn, np.inf)
-        arg = np.argmin(total, axis=0)
-        back.append(arg)
-        cost = total[arg, np.arange(len(b[0]))] + dev[k]
-        if not np.isfinite(cost).any():
-            return None
-    pick = np.zeros(K, np.int64)
-    pick[-1] = int(np.argmin(cost))
-    for k in range(K - 1, 0, -1):
-        pick[k - 1] = back[k - 1][pick[k]]
+        return np.where((turn <= reach) & (jump <= o.joint_step_deg), turn * turn, np.inf)
+    pick = least_cost_path(dev, step)
+    if pick is None:
+        return None
     out = [np.stack([st[f][j] for st, j in zip(states, pick)]) for f in range(5)]
     return out[0], out[1], out[2], out[3], ~out[4]

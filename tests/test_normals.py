@@ -398,3 +398,37 @@ def test_compiled_fit_matches_a_direct_weighted_least_squares():
             g = beta[1:3] / radius
             ref = np.array([-g[0], -g[1], 1.0]) / np.sqrt(1 + g @ g)
             assert np.degrees(np.arccos(min(1.0, float(n @ ref)))) < 1e-3
+
+
+def test_cam_stack_passes_keep_exact_normals_and_turn_smoothly_along_the_beads():
+    """A CAM-like part under one layer comment (`cam_parts.cam_stack`: six curved layers of a
+    40 mm sphere cap, each a raster of separate rows joined by z-hop travels, then a contour loop
+    on the vertical flank beside the sheets' edges, entered by a lead-in from the sheet): the
+    layer splits into a raster and a contour pass per curved layer; the rasters keep the sphere's
+    normals and the loops the vertical of the wall they stand on, and neither turns along the
+    beads more than the exact normal does. Beside each loop stand the edges of the sheets below
+    (0.15 mm away, 0.25 mm lower), as near as the loop beneath but not what the loop rests on."""
+    from cam_parts import cam_stack
+    part = cam_stack()
+    tp = part.toolpath
+    nr = estimate_normals(tp)
+    assert any("stacked sheets" in w and "12 passes" in w for w in nr.warnings), nr.warnings
+    kind = part.kind[nr.rows]
+    exact = part.normal[nr.rows]
+    err = np.degrees(np.arccos(np.clip(np.sum(nr.normal * exact, axis=1), -1, 1)))
+    raster, loop = kind == 1, kind == 2
+    # one short edge row of the top layer is missed by the split (it lies over the layer below
+    # across a 0.5 mm cell border, and joins the contour pass before it): it is directed from
+    # beneath; the bounds allow for its 5 points
+    assert nr.wall[raster].mean() <= 0.001 and nr.wall[loop].all()
+    assert err[raster].mean() <= 0.1 and np.percentile(err[raster], 99) <= 0.5, err[raster].max()
+    # the first loop rests on nothing printed (the vertical, exact); the others on the loop below
+    assert err[loop].mean() <= 0.5 and np.percentile(err[loop], 99) <= 3.0, (
+        err[loop].mean(), np.percentile(err[loop], 99))
+    r = nr.rows
+    along = (tp.run[r[1:]] == tp.run[r[:-1]]) & (kind[1:] == kind[:-1])
+    turn = np.degrees(np.arccos(np.clip(np.sum(nr.normal[1:] * nr.normal[:-1], axis=1), -1, 1)))
+    turn_exact = np.degrees(np.arccos(np.clip(np.sum(exact[1:] * exact[:-1], axis=1), -1, 1)))
+    on_rows, on_loops = along & raster[1:], along & loop[1:]
+    assert np.percentile(turn[on_rows], 99) <= np.percentile(turn_exact[on_rows], 99) + 0.2
+    assert np.percentile(turn[on_loops], 99) <= 1.0, np.percentile(turn[on_loops], 99)

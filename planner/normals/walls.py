@@ -22,6 +22,8 @@ STEEP_NZ = 0.5          # a sheet normal tilted more than 60 deg from vertical: 
 WALL_LAYER_SHARE = 0.5  # more than this share of a layer's points are open fan or steep: a wall layer
 _MIN_RISE_MM = 0.02     # a point beneath must be at least this far across the track
 _MAX_LEAN = 0.5         # ... and rise at least this fraction of that distance (within 60 deg of up)
+_ALONGSIDE_COS = np.cos(np.radians(30.0))   # tracks within 30 deg of the bead's direction run alongside
+_TIE = 1.1            # tracks within this factor of the nearest one's distance: as near as it
 _SMOOTH_POINTS = 2      # directions averaged over this many neighbours each way along the track
 
 
@@ -104,9 +106,31 @@ def tangents(tp: Toolpath, rows: np.ndarray) -> np.ndarray:
 
 
 def _foot(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Nearest point to p on each segment a -> b (points along the last axis)."""
     ab = b - a
-    t = np.sum((p - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-18)
-    return a + np.clip(t, 0.0, 1.0)[:, None] * ab
+    t = np.sum((p - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-18)
+    return a + np.clip(t, 0.0, 1.0)[..., None] * ab
+
+
+def _track_feet(tp: Toolpath, p: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(q, k, 3) nearest point to each point p (q, 3) on the track through each candidate row r
+    (q, k): on its extrusion segments on either side of r (r itself on a lone point)."""
+    n = len(tp)
+    xyz = tp.xyz_mm
+    r_next = np.minimum(r + 1, n - 1)
+    q0 = xyz[r]
+    pp = p[:, None, :]
+    best = q0
+    d = np.sum((pp - q0) ** 2, axis=2)
+    # the segment into r is an extrusion where r extrudes, the one out of r where r + 1 does
+    for other, on in ((xyz[np.maximum(r - 1, 0)], tp.extrude[r]),
+                      (xyz[r_next], (r + 1 < n) & tp.extrude[r_next])):
+        f = _foot(pp, q0, other)
+        df = np.sum((pp - f) ** 2, axis=2)
+        nearer = on & (df < d)
+        best = np.where(nearer[..., None], f, best)
+        d = np.where(nearer, df, d)
+    return best
 
 
 def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.ndarray,
@@ -128,7 +152,10 @@ def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.
     d, j = d.reshape(len(p), -1), j.reshape(len(p), -1)
     ok = np.isfinite(d)
     jj = np.where(ok, j, 0)
-    off = p[:, None, :] - pts[jj]
+    # offsets from the candidates' tracks, not their vertices: a track written with long chords
+    # (a contour's 1 mm steps) is as near as one written densely beside it (a raster's row ends),
+    # which its vertices alone would not say
+    off = p[:, None, :] - _track_feet(tp, p, rows[jj])
     along = np.sum(off * t[:, None, :], axis=2)
     across = off - along[..., None] * t[:, None, :]
     dist_across = np.linalg.norm(across, axis=2)
@@ -136,7 +163,13 @@ def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.
     ok &= dist_across > _MIN_RISE_MM
     ok &= across[..., 2] > _MAX_LEAN * dist_across
     found = ok.any(axis=1)
-    best = np.argmax(ok, axis=1)                 # candidates come nearest first
+    # a wall's bead rests on the track beneath it, which runs alongside; a track that crosses
+    # beneath it (a lead-in coming down from a sheet, a raster's row) is only where one is not
+    alongside = ok & (np.abs(np.sum(tangent[jj] * t[:, None, :], axis=2)) >= _ALONGSIDE_COS)
+    ok = np.where(alongside.any(axis=1)[:, None], alongside, ok)
+    dist = np.where(ok, np.linalg.norm(off, axis=2), np.inf)
+    close = dist <= _TIE * dist.min(axis=1, keepdims=True)
+    best = np.argmax(np.where(close, across[..., 2] / np.maximum(dist_across, 1e-12), -np.inf), axis=1)
     r = rows[jj[np.arange(len(p)), best]]
     # the point beneath: on the track through the candidate, a quadratic through it and its two
     # neighbours (a chord would cut inside a curved track by its sagitta, tilting the direction);

@@ -113,6 +113,9 @@ def main() -> None:
     from_end = np.minimum(pos, length[gid] - 1 - pos)
     dev, inside = _deviation(tp, rows, n, group, OrientOptions().smooth_mm, OrientOptions().curve_mm)
     print(_line("all points", dev, inside))
+    on_layer = same & last[1:]
+    print(f"layer {lay.max()}: turn along the beads median {np.median(turn[on_layer]):.2f} deg, "
+          f"> 3 deg {np.mean(turn[on_layer] > 3):.0%}, > 10 deg {np.mean(turn[on_layer] > 10):.0%}")
     for name, m in kinds.items():
         tm = same & m[1:]
         rm = triple & m[1:-1]

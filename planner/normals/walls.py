@@ -3,7 +3,9 @@
 A wall bead rests on the bead printed beneath it (the previous turn of a spiral, the previous
 layer of a wall), so its deposition direction is the direction from that point to the bead, made
 perpendicular to the path tangent: vertical on a straight wall, tilted outward on a flared one,
-tilted along the path where the layer rises and falls.
+tilted along the path where the layer rises and falls. Where other tracks pass beneath or beside
+the bead (a CAM part's lead-ins and sheet edges next to its contours), the track it rests on is
+the one running alongside it, most directly beneath (`from_beneath`).
 
 Which points are walls: on a non-planar layer, a point where the layer is not a height field over
 the bed: it stands up (points close in XY far apart in Z: a spiral's turns, a wall's layers), or
@@ -22,8 +24,9 @@ STEEP_NZ = 0.5          # a sheet normal tilted more than 60 deg from vertical: 
 WALL_LAYER_SHARE = 0.5  # more than this share of a layer's points are open fan or steep: a wall layer
 _MIN_RISE_MM = 0.02     # a point beneath must be at least this far across the track
 _MAX_LEAN = 0.5         # ... and rise at least this fraction of that distance (within 60 deg of up)
-_ALONGSIDE_COS = np.cos(np.radians(30.0))   # tracks within 30 deg of the bead's direction run alongside
-_TIE = 1.1            # tracks within this factor of the nearest one's distance: as near as it
+_ALONGSIDE_COS = np.cos(np.radians(30.0))  # a track within 30 deg of the bead's direction runs alongside
+_AS_NEAR = 1.1          # tracks within this factor of the nearest one's distance are as near
+_CHUNK = 100_000        # points whose candidates are weighed at once
 _SMOOTH_POINTS = 2      # directions averaged over this many neighbours each way along the track
 
 
@@ -133,21 +136,11 @@ def _track_feet(tp: Toolpath, p: np.ndarray, r: np.ndarray) -> np.ndarray:
     return best
 
 
-def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.ndarray,
-                 radius_mm: float = 2.0, k: int = 16) -> tuple[np.ndarray, np.ndarray]:
-    """Deposition direction of points `rows[query]` from the nearest earlier-printed point under
-    them, and a mask of the points that found one (the others get the vertical made
-    perpendicular to the tangent: the bed, or nothing printed below).
-
-    Candidates are the k nearest extrusion points (3-D, within `radius_mm`) printed earlier whose
-    offset across the track rises (within 60 deg of up); the nearest wins, and the point beneath
-    is its foot on the track segments at it."""
-    xyz = tp.xyz_mm
-    pts = xyz[rows]
-    p = pts[query]
-    t = tangent[query]
-    tree = cKDTree(pts)
-    k = max(1, min(k, len(pts)))
+def _pick_beneath(tp: Toolpath, rows: np.ndarray, tree: cKDTree, tangent: np.ndarray, p: np.ndarray,
+                  t: np.ndarray, p_rows: np.ndarray, k: int, radius_mm: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row of the point each point p (tangent t, row p_rows) rests on (see `from_beneath`),
+    whether it found one, and its offset across the track from that track's nearest point."""
     d, j = tree.query(p, k=k, distance_upper_bound=radius_mm)
     d, j = d.reshape(len(p), -1), j.reshape(len(p), -1)
     ok = np.isfinite(d)
@@ -159,7 +152,7 @@ def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.
     along = np.sum(off * t[:, None, :], axis=2)
     across = off - along[..., None] * t[:, None, :]
     dist_across = np.linalg.norm(across, axis=2)
-    ok &= rows[jj] < rows[query][:, None]
+    ok &= rows[jj] < p_rows[:, None]
     ok &= dist_across > _MIN_RISE_MM
     ok &= across[..., 2] > _MAX_LEAN * dist_across
     found = ok.any(axis=1)
@@ -168,9 +161,38 @@ def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.
     alongside = ok & (np.abs(np.sum(tangent[jj] * t[:, None, :], axis=2)) >= _ALONGSIDE_COS)
     ok = np.where(alongside.any(axis=1)[:, None], alongside, ok)
     dist = np.where(ok, np.linalg.norm(off, axis=2), np.inf)
-    close = dist <= _TIE * dist.min(axis=1, keepdims=True)
+    close = dist <= _AS_NEAR * dist.min(axis=1, keepdims=True)
     best = np.argmax(np.where(close, across[..., 2] / np.maximum(dist_across, 1e-12), -np.inf), axis=1)
-    r = rows[jj[np.arange(len(p)), best]]
+    at = np.arange(len(p))
+    return rows[jj[at, best]], found, across[at, best]
+
+
+def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.ndarray,
+                 radius_mm: float = 2.0, k: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Deposition direction of points `rows[query]` from the nearest earlier-printed point under
+    them, and a mask of the points that found one (the others get the vertical made
+    perpendicular to the tangent: the bed, or nothing printed below).
+
+    Candidates are the tracks through the k nearest extrusion points (3-D, within `radius_mm`)
+    printed earlier whose offset across the track, from the track's nearest point, rises (within
+    60 deg of up). Tracks running alongside the bead go before those crossing beneath it; of them
+    the nearest wins, or of those within 10 % of its distance the one most directly beneath (a
+    wall rests on the wall below it, not on a sheet's edge standing beside it). The point beneath
+    is then on that track, through the candidate point."""
+    xyz = tp.xyz_mm
+    pts = xyz[rows]
+    p = pts[query]
+    t = tangent[query]
+    tree = cKDTree(pts)
+    k = max(1, min(k, len(pts)))
+    r = np.empty(len(p), np.int64)
+    found = np.empty(len(p), bool)
+    fallback = np.empty((len(p), 3))
+    # in chunks: the (chunk, k, 3) candidate arrays stay bounded on a million-point spiral
+    for c in range(0, len(p), _CHUNK):
+        sl = slice(c, c + _CHUNK)
+        r[sl], found[sl], fallback[sl] = _pick_beneath(tp, rows, tree, tangent, p[sl], t[sl],
+                                                       rows[query[sl]], k, radius_mm)
     # the point beneath: on the track through the candidate, a quadratic through it and its two
     # neighbours (a chord would cut inside a curved track by its sagitta, tilting the direction);
     # at a track's end, the nearer foot on its one segment
@@ -191,7 +213,6 @@ def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.
     off = p - under
     off = off - np.sum(off * t, axis=1)[:, None] * t
     # a foot that does not rise (a sharp turn of the track beneath) keeps the candidate's offset
-    fallback = across[np.arange(len(p)), best]
     off = np.where((off[:, 2] > _MAX_LEAN * np.linalg.norm(off, axis=1))[:, None], off, fallback)
     up = np.array([0.0, 0.0, 1.0])
     off = np.where(found[:, None], off, up - t[:, 2:3] * t)

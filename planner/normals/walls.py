@@ -16,6 +16,7 @@ and all its points take the direction from beneath; elsewhere only the steep one
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from ..toolpath import Toolpath
@@ -115,25 +116,83 @@ def _foot(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a + np.clip(t, 0.0, 1.0)[..., None] * ab
 
 
-def _track_feet(tp: Toolpath, p: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """(q, k, 3) nearest point to each point p (q, 3) on the track through each candidate row r
-    (q, k): on its extrusion segments on either side of r (r itself on a lone point)."""
-    n = len(tp)
-    xyz = tp.xyz_mm
-    r_next = np.minimum(r + 1, n - 1)
-    q0 = xyz[r]
-    pp = p[:, None, :]
-    best = q0
-    d = np.sum((pp - q0) ** 2, axis=2)
-    # the segment into r is an extrusion where r extrudes, the one out of r where r + 1 does
-    for other, on in ((xyz[np.maximum(r - 1, 0)], tp.extrude[r]),
-                      (xyz[r_next], (r + 1 < n) & tp.extrude[r_next])):
-        f = _foot(pp, q0, other)
-        df = np.sum((pp - f) ** 2, axis=2)
-        nearer = on & (df < d)
-        best = np.where(nearer[..., None], f, best)
-        d = np.where(nearer, df, d)
-    return best
+@njit(cache=True, nogil=True)
+def _nearer_foot(px, py, pz, ax, ay, az, bx, by, bz, best, d2):
+    """The foot of p on segment a -> b into best[0:3] where it is nearer than d2; new d2."""
+    ux, uy, uz = bx - ax, by - ay, bz - az
+    uu = ux * ux + uy * uy + uz * uz
+    s = ((px - ax) * ux + (py - ay) * uy + (pz - az) * uz) / max(uu, 1e-18)
+    s = min(max(s, 0.0), 1.0)
+    fx, fy, fz = ax + s * ux, ay + s * uy, az + s * uz
+    df = (px - fx) ** 2 + (py - fy) ** 2 + (pz - fz) ** 2
+    if df < d2:
+        best[0], best[1], best[2] = fx, fy, fz
+        return df
+    return d2
+
+
+@njit(cache=True, nogil=True)
+def _pick_kernel(xyz, extrude, rows, tangent, p, t, p_rows, jj, valid, alongside_cos, as_near,
+                 min_rise, max_lean, out_r, out_found, out_across):
+    """Per point p (tangent t): of its candidates jj (rows[jj] printed before p_rows), the track
+    it rests on (see `from_beneath`), measured from each candidate track's nearest point."""
+    q, k = jj.shape
+    n = xyz.shape[0]
+    ok = np.empty(k, np.bool_)
+    beside = np.empty(k, np.bool_)
+    dist = np.empty(k)
+    lean = np.empty(k)
+    acr = np.empty((k, 3))
+    foot = np.empty(3)
+    for a in range(q):
+        px, py, pz = p[a, 0], p[a, 1], p[a, 2]
+        tx, ty, tz = t[a, 0], t[a, 1], t[a, 2]
+        any_ok = False
+        any_beside = False
+        for b in range(k):
+            c = jj[a, b]
+            r = rows[c]
+            # offset from the candidate's track: its nearest point on the segments into and out
+            # of the candidate (a track's long chords are as near as a dense track's vertices)
+            foot[0], foot[1], foot[2] = xyz[r, 0], xyz[r, 1], xyz[r, 2]
+            d2 = (px - foot[0]) ** 2 + (py - foot[1]) ** 2 + (pz - foot[2]) ** 2
+            x0, y0, z0 = xyz[r, 0], xyz[r, 1], xyz[r, 2]
+            if extrude[r] and r > 0:
+                d2 = _nearer_foot(px, py, pz, x0, y0, z0, xyz[r - 1, 0], xyz[r - 1, 1],
+                                  xyz[r - 1, 2], foot, d2)
+            if r + 1 < n and extrude[r + 1]:
+                d2 = _nearer_foot(px, py, pz, x0, y0, z0, xyz[r + 1, 0], xyz[r + 1, 1],
+                                  xyz[r + 1, 2], foot, d2)
+            ox, oy, oz = px - foot[0], py - foot[1], pz - foot[2]
+            al = ox * tx + oy * ty + oz * tz
+            cx, cy, cz = ox - al * tx, oy - al * ty, oz - al * tz
+            da = np.sqrt(cx * cx + cy * cy + cz * cz)
+            acr[b, 0], acr[b, 1], acr[b, 2] = cx, cy, cz
+            ok[b] = valid[a, b] and r < p_rows[a] and da > min_rise and cz > max_lean * da
+            dist[b] = np.sqrt(ox * ox + oy * oy + oz * oz)
+            lean[b] = cz / max(da, 1e-12)
+            beside[b] = ok[b] and abs(tangent[c, 0] * tx + tangent[c, 1] * ty
+                                      + tangent[c, 2] * tz) >= alongside_cos
+            any_ok = any_ok or ok[b]
+            any_beside = any_beside or beside[b]
+        best = 0
+        if any_ok:
+            # tracks alongside the bead before those crossing beneath it; of them the nearest,
+            # or of those as near the one most directly beneath
+            near = np.inf
+            for b in range(k):
+                use = beside[b] if any_beside else ok[b]
+                if use and dist[b] < near:
+                    near = dist[b]
+            top = -np.inf
+            for b in range(k):
+                use = beside[b] if any_beside else ok[b]
+                if use and dist[b] <= as_near * near and lean[b] > top:
+                    top = lean[b]
+                    best = b
+        out_r[a] = rows[jj[a, best]]
+        out_found[a] = any_ok
+        out_across[a, 0], out_across[a, 1], out_across[a, 2] = acr[best, 0], acr[best, 1], acr[best, 2]
 
 
 def _pick_beneath(tp: Toolpath, rows: np.ndarray, tree: cKDTree, tangent: np.ndarray, p: np.ndarray,
@@ -143,28 +202,17 @@ def _pick_beneath(tp: Toolpath, rows: np.ndarray, tree: cKDTree, tangent: np.nda
     whether it found one, and its offset across the track from that track's nearest point."""
     d, j = tree.query(p, k=k, distance_upper_bound=radius_mm)
     d, j = d.reshape(len(p), -1), j.reshape(len(p), -1)
-    ok = np.isfinite(d)
-    jj = np.where(ok, j, 0)
-    # offsets from the candidates' tracks, not their vertices: a track written with long chords
-    # (a contour's 1 mm steps) is as near as one written densely beside it (a raster's row ends),
-    # which its vertices alone would not say
-    off = p[:, None, :] - _track_feet(tp, p, rows[jj])
-    along = np.sum(off * t[:, None, :], axis=2)
-    across = off - along[..., None] * t[:, None, :]
-    dist_across = np.linalg.norm(across, axis=2)
-    ok &= rows[jj] < p_rows[:, None]
-    ok &= dist_across > _MIN_RISE_MM
-    ok &= across[..., 2] > _MAX_LEAN * dist_across
-    found = ok.any(axis=1)
-    # a wall's bead rests on the track beneath it, which runs alongside; a track that crosses
-    # beneath it (a lead-in coming down from a sheet, a raster's row) is only where one is not
-    alongside = ok & (np.abs(np.sum(tangent[jj] * t[:, None, :], axis=2)) >= _ALONGSIDE_COS)
-    ok = np.where(alongside.any(axis=1)[:, None], alongside, ok)
-    dist = np.where(ok, np.linalg.norm(off, axis=2), np.inf)
-    close = dist <= _AS_NEAR * dist.min(axis=1, keepdims=True)
-    best = np.argmax(np.where(close, across[..., 2] / np.maximum(dist_across, 1e-12), -np.inf), axis=1)
-    at = np.arange(len(p))
-    return rows[jj[at, best]], found, across[at, best]
+    valid = np.isfinite(d)
+    jj = np.where(valid, j, 0)
+    r = np.empty(len(p), np.int64)
+    found = np.empty(len(p), np.bool_)
+    across = np.empty((len(p), 3))
+    _pick_kernel(np.ascontiguousarray(tp.xyz_mm, dtype=np.float64), np.ascontiguousarray(tp.extrude),
+                 np.ascontiguousarray(rows, dtype=np.int64), np.ascontiguousarray(tangent, dtype=np.float64),
+                 np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64),
+                 np.ascontiguousarray(p_rows, dtype=np.int64), np.ascontiguousarray(jj, dtype=np.int64),
+                 valid, float(_ALONGSIDE_COS), _AS_NEAR, _MIN_RISE_MM, _MAX_LEAN, r, found, across)
+    return r, found, across
 
 
 def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.ndarray,

@@ -174,7 +174,8 @@ def timing_setup(cell: Cell, opts: PlanOptions = PlanOptions()) -> tuple[TimingL
     step_deg = max(TravelSpec.travel_step_deg, wrist_deg_s * min_move_s)
     travel = TravelSpec(ik=lambda x, qt, qn: tcp_ik(cell, x, qt, qn),
                         fk=lambda q: tcp_fk(cell, q), clearance_m=opts.lift_mm * 1e-3,
-                        travel_step_m=step_m, travel_step_deg=step_deg, min_move_s=min_move_s)
+                        travel_step_m=step_m, travel_step_deg=step_deg, min_move_s=min_move_s,
+                        memo={})
     return limits, travel
 
 

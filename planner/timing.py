@@ -172,6 +172,10 @@ class TravelSpec:
     # Toolpath rows (sorted) where the robot must stand: a run end the G-code retracts at, a
     # start point it primes at (planner/retract.py); travels from / to them are not chained
     stand_rows: np.ndarray | None = None
+    # reconfiguration routes already searched in this plan, by their inputs: the second and third
+    # timing passes (planner/pipeline.py) change feeds, not where a travel must go, and a hard
+    # cell's routes cost seconds each pass. None: no memo
+    memo: dict | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -1378,7 +1382,12 @@ def _near_max(hm: _HeightMap, xy: np.ndarray, radius: float) -> np.ndarray:
     reach = radius + 2.0 * hm.cell * 0.7072
     w = int(np.ceil(reach / hm.cell))
     ij_all = np.floor((xy - hm.lo) / hm.cell).astype(np.int64)
-    ij, inv = np.unique(ij_all, axis=0, return_inverse=True)
+    # the cells as one integer each: np.unique on rows sorts lexically, several times slower
+    lo = ij_all.min(axis=0)
+    span = int(ij_all[:, 1].max() - lo[1]) + 1
+    key, inv = np.unique((ij_all[:, 0] - lo[0]) * span + (ij_all[:, 1] - lo[1]),
+                         return_inverse=True)
+    ij = np.column_stack((key // span + lo[0], key % span + lo[1]))
     out = np.full(ij.shape[0], -np.inf)
     for di in range(-w, w + 1):
         for dj in range(-w, w + 1):
@@ -1597,6 +1606,34 @@ def _reconfigure_travels(traj: Trajectory, travels: np.ndarray, e_rows: np.ndarr
     vel = np.asarray(lim.vel_rad_s, float) * lim.vel_scale * (1.0 - 1e-6)
     acc = np.asarray(lim.acc_rad_s2, float) * (1.0 - 1e-6)
     jerk = (np.asarray(lim.jerk_rad_s3, float) if lim.jerk_rad_s3 is not None else 10.0 * acc)
+    key = None
+    if spec.memo is not None:
+        ends = np.concatenate((e_rows, b_rows))
+        key = _digest(travels, traj.xyz_m[ends], np.asarray(traj.quat_wxyz)[ends],
+                      np.asarray(traj.q_rad)[ends], z0, pts, pts_run, vel, acc, jerk,
+                      [spec.clearance_m, spec.radius_m, spec.travel_step_m, spec.travel_step_deg,
+                       spec.travel_max_dq_rad, spec.min_move_s], [id(spec.ik), id(spec.fk)])
+        if key in spec.memo:
+            return spec.memo[key]
+    out = _reconfigure_all(traj, travels, e_rows, b_rows, z0, pts, pts_run, spec, vel, acc, jerk)
+    if key is not None:
+        spec.memo[key] = out
+    return out
+
+
+def _digest(*arrays) -> bytes:
+    import hashlib
+    h = hashlib.blake2b(digest_size=20)
+    for a in arrays:
+        a = np.ascontiguousarray(np.asarray(a, np.float64))
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.digest()
+
+
+def _reconfigure_all(traj: Trajectory, travels: np.ndarray, e_rows: np.ndarray, b_rows: np.ndarray,
+                     z0: np.ndarray, pts: np.ndarray, pts_run: np.ndarray, spec: TravelSpec,
+                     vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray) -> dict:
     hm = _HeightMap(pts, max(spec.radius_m * 0.5, 1e-4))
     filled = 0
     top = float(pts[:, 2].max())

@@ -615,6 +615,28 @@ def _branch_change_plan(min_move_s=0.0, step_m=TravelSpec.travel_step_m):
     return traj, spec, out, rep
 
 
+def test_reconfiguration_routes_are_searched_once_per_plan():
+    """A plan times its rows up to three times with other feeds (planner/pipeline.py); the
+    reconfiguration routes, searched in seconds on a hard cell, come from the plan's memo when
+    the travels are the same, and the plan is the one it would be without the memo."""
+    from dataclasses import replace
+    traj, spec, _, _ = _branch_change_plan()
+    memo: dict = {}
+    with_memo = replace(spec, memo=memo)
+    time_trajectory(traj, LIM, with_memo)
+    assert len(memo) == 1
+    slower = replace(traj, feed_m_s=np.asarray(traj.feed_m_s) * 0.5)
+    out, rep = time_trajectory(slower, LIM, with_memo)
+    assert len(memo) == 1                                  # the same travels: the memo's route
+    ref, ref_rep = time_trajectory(slower, LIM, spec)
+    assert rep.reconfigured_travels == ref_rep.reconfigured_travels == 1
+    assert np.array_equal(out.t_s, ref.t_s) and np.array_equal(out.q_rad, ref.q_rad)
+    assert rep.cycle_s > time_trajectory(traj, LIM, spec)[1].cycle_s
+    # another clearance is another route
+    time_trajectory(traj, LIM, replace(with_memo, clearance_m=2.0 * spec.clearance_m))
+    assert len(memo) == 2
+
+
 def test_branch_change_travels_by_a_checked_joint_space_move():
     traj, spec, out, rep = _branch_change_plan()
     assert rep.reconfigured_travels == 1 and np.array_equal(rep.reconfigured, [False, True])

@@ -377,8 +377,13 @@ def _add_plan(sub) -> None:
                         "the joint and wrist margins, then cycle time; default), cycle (shortest "
                         "cycle time), speed (most of the path at the feed)")
     g.add_argument("--scheduler", metavar="ADDR",
-                   help="Dask scheduler (tcp://host:8786) that scores --place auto candidates "
-                        "in parallel")
+                   help="Dask scheduler (tcp://host:8786) whose workers plan the orientation's "
+                        "blocks of runs (the fast path and the repair) and score --place auto "
+                        "candidates in parallel; the plan is the same as in one process")
+    g.add_argument("--workers", type=int, metavar="N",
+                   help="as --scheduler, on a LocalCluster of N worker processes started for "
+                        "this plan (a few seconds to start: worth it where the repair has much "
+                        "to do, e.g. a cell at the edge of its reach)")
     c = p.add_argument_group("cell")
     c.add_argument("--cell", help="cell name (models/cells) or TOML file; default irb4600_angled")
     c.add_argument("--robot", help="replace the cell's robot (e.g. irb6700)")
@@ -502,18 +507,29 @@ def _run_plan(args, console: Console) -> int:
         bars.append(console.bar(stage))
         return bars[-1]
 
+    if args.workers is not None and args.workers < 1:
+        raise InputError("--workers must be at least 1")
+    if args.workers and args.scheduler:
+        raise InputError("--workers starts a LocalCluster, --scheduler uses an existing one: "
+                         "give one of them")
     client = None
     try:
         if args.scheduler:
             from .sweep import connect
             client = connect(args.scheduler)
+        elif args.workers:
+            from .sweep import local_client
+            client = local_client(args.workers)
         res = plan_gcode(gcode, opts, progress_for, client=client)
         paths = write_outputs(res, outdir, deterministic=not args.timings)
     finally:
         for b in bars:
             b.close()
         if client is not None:
+            cluster = client.cluster if args.workers else None
             client.close()
+            if cluster is not None:
+                cluster.close()
     for w in res.warnings:
         console.warn(w)
     o = res.orient

@@ -253,7 +253,8 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
         tp, nr = rotate_toolpath(tp, nr, opts.rotate_deg)
 
     t = time.perf_counter()
-    traj, orep = plan_orientation(tp, nr, cell, opts.orient, progress=bar("orient"))
+    traj, orep = plan_orientation(tp, nr, cell, opts.orient, progress=bar("orient"),
+                                   client=client)
     stage_s["orient"] = time.perf_counter() - t
 
     timing = None

@@ -35,7 +35,7 @@ from .progress import Progress
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_INFEASIBLE = 0, 1, 2, 3
 # options the sweep decides itself: where outputs go, and what would make tables differ per run
-_NOT_STUDY_OPTIONS = {"gcode", "output", "timings", "scheduler", "func", "help", "quiet", "debug"}
+_NOT_STUDY_OPTIONS = {"gcode", "output", "timings", "scheduler", "workers", "func", "help", "quiet", "debug"}
 WRITE_EVERY_S = 1.0           # tables are rewritten at most this often while plans finish
 
 

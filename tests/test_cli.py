@@ -108,3 +108,13 @@ def test_unknown_command_and_missing_argument(capsys):
     assert rc == 2 and len(err) == 1 and err[0].startswith("nps: error:")
     rc, _, err = _run(capsys, ["plan"])
     assert rc == 2 and len(err) == 1 and err[0].startswith("nps: error:")
+
+
+def test_workers_option_is_checked_before_planning(tmp_path, capsys):
+    out = tmp_path / "out"
+    rc, _, err = _run(capsys, ["plan", str(EXAMPLE), "-o", str(out), "--workers", "0"])
+    assert rc == 2 and len(err) == 1 and "--workers must be at least 1" in err[0]
+    rc, _, err = _run(capsys, ["plan", str(EXAMPLE), "-o", str(out), "--workers", "2",
+                               "--scheduler", "tcp://127.0.0.1:1"])
+    assert rc == 2 and len(err) == 1 and "give one of them" in err[0]
+    assert not out.exists()

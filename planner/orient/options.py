@@ -43,7 +43,9 @@ class OrientOptions:
     overlap: int = 50
     search: bool = True                 # other branches, stricter axes, baselines, run splits
     max_splits: int = 8                 # run splits per run before a run is declared infeasible
-    block_points: int = 50_000          # points per block of whole runs (cache-sized work)
+    block_points: int = 50_000          # points per block of whole runs (bounded memory; the
+                                        # unit of work of a Dask client's workers; the runs
+                                        # of a block choose their branches together)
 
     def validate(self) -> None:
         if self.method not in METHODS:

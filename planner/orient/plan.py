@@ -113,8 +113,10 @@ def attempt(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.nd
 
 
 def plan_orientation(tp: Toolpath, normals, cell, opts: OrientOptions = OrientOptions(),
-                     progress: Progress = None) -> tuple[Trajectory, OrientReport]:
-    """Tool pose and joints for every row of `normals` (extrusion points incl. run starts)."""
+                     progress: Progress = None, client=None) -> tuple[Trajectory, OrientReport]:
+    """Tool pose and joints for every row of `normals` (extrusion points incl. run starts).
+    With a Dask `client` the blocks of whole runs go through the fast path and the repair on its
+    workers (the same blocks as in one process, so the same plan)."""
     from .search import search
     opts.validate()
     if opts.max_dev_deg is None:    # the file's own tool directions are followed, estimates not
@@ -140,9 +142,16 @@ def plan_orientation(tp: Toolpath, normals, cell, opts: OrientOptions = OrientOp
     t = time.perf_counter()
     plan = RunPlan(np.empty((N, 3, 3)), np.empty((N, 6)), np.empty(N, np.int64), np.empty(N),
                    np.zeros(N, bool), 0, RepairCounts())
-    for a, b in blocks(group, opts.block_points):
-        out = attempt(cell, opts, lim, xyz_mm[a:b], n[a:b], group[a:b],
-                      Strategy(method=opts.method))
+    cuts = blocks(group, opts.block_points)
+    strategy = Strategy(method=opts.method)
+    if client is not None and len(cuts) > 1:
+        futures = [client.submit(attempt, cell, opts, lim, xyz_mm[a:b], n[a:b], group[a:b],
+                                 strategy, pure=False) for a, b in cuts]
+        outs = (f.result() for f in futures)
+    else:
+        outs = (attempt(cell, opts, lim, xyz_mm[a:b], n[a:b], group[a:b], strategy)
+                for a, b in cuts)
+    for (a, b), out in zip(cuts, outs):
         plan.put(np.arange(a, b), out)
         plan.stations += out.stations
         plan.counts.add(out.counts)

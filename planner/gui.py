@@ -143,7 +143,7 @@ def build_job(form: Form) -> Job:
 
     tilt = _number(form.max_tilt_deg, "Max tilt", "deg")
     if not 0.0 < tilt < 90.0:
-        raise InputError(f"Max tilt must be between 0 and 90 deg, not {tilt:g}")
+        raise InputError(f"Max tilt must be more than 0 and less than 90 deg, not {tilt:g}")
     margins = {}
     for key, label, unit in (("joint_margin_deg", "Joint margin", "deg"),
                              ("wrist_margin_deg", "Wrist margin", "deg"),

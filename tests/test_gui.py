@@ -89,7 +89,7 @@ def test_form_values_map_to_plan_options(tmp_path):
     (dict(gcode="/nonexistent/part.gcode"), "/nonexistent/part.gcode: no such G-code file"),
     (dict(max_tilt_deg="abc"), "Max tilt: 'abc' is not a number (deg)"),
     (dict(max_tilt_deg=""), "Max tilt: enter a number (deg)"),
-    (dict(max_tilt_deg="95"), "Max tilt must be between 0 and 90 deg, not 95"),
+    (dict(max_tilt_deg="95"), "Max tilt must be more than 0 and less than 90 deg, not 95"),
     (dict(max_tilt_deg="nan"), "Max tilt: 'nan' is not a finite number"),
     (dict(joint_margin_deg="-1"), "Joint margin must not be negative, not -1"),
     (dict(wrist_margin_deg="x"), "Wrist margin: 'x' is not a number (deg)"),

@@ -52,7 +52,9 @@ class OrientOptions:
             raise InputError(f"unknown orientation method '{self.method}' "
                              f"(choose {', '.join(METHODS)})")
         if not 0.0 < self.max_tilt_deg < 90.0:
-            raise InputError(f"--max-tilt must be between 0 and 90 deg, not {self.max_tilt_deg}")
+            raise InputError(f"--max-tilt must be more than 0 and less than 90 deg, not "
+                             f"{self.max_tilt_deg:g} (for a nozzle held vertical give a small cone, "
+                             f"e.g. 0.5)")
         if self.joint_margin_deg < 0 or self.wrist_margin_deg < 0:
             raise InputError("joint and wrist margins must not be negative")
         for name, flag in (("smooth_mm", "--smooth"), ("curve_mm", "--smooth-turn")):

@@ -43,14 +43,18 @@ class OrientOptions:
     overlap: int = 50
     search: bool = True                 # other branches, stricter axes, baselines, run splits
     max_splits: int = 8                 # run splits per run before a run is declared infeasible
-    block_points: int = 50_000          # points per block of whole runs (cache-sized work)
+    block_points: int = 50_000          # points per block of whole runs (bounded memory; the
+                                        # unit of work of a Dask client's workers; the runs
+                                        # of a block choose their branches together)
 
     def validate(self) -> None:
         if self.method not in METHODS:
             raise InputError(f"unknown orientation method '{self.method}' "
                              f"(choose {', '.join(METHODS)})")
         if not 0.0 < self.max_tilt_deg < 90.0:
-            raise InputError(f"--max-tilt must be between 0 and 90 deg, not {self.max_tilt_deg}")
+            raise InputError(f"--max-tilt must be more than 0 and less than 90 deg, not "
+                             f"{self.max_tilt_deg:g} (for a nozzle held vertical give a small cone, "
+                             f"e.g. 0.5)")
         if self.joint_margin_deg < 0 or self.wrist_margin_deg < 0:
             raise InputError("joint and wrist margins must not be negative")
         for name, flag in (("smooth_mm", "--smooth"), ("curve_mm", "--smooth-turn")):

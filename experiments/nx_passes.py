@@ -66,9 +66,16 @@ def _passes(tp, rows: np.ndarray, last: np.ndarray) -> np.ndarray:
 
 
 def _deviation(tp, rows, n, group, smooth_mm: float, curve_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    o = OrientOptions()
-    axis, clipped = plan_axes(n, tp.xyz_mm[rows], group, o.max_tilt_deg, smooth_mm, curve_mm, 0.0)
+    """Angle (deg) of the axis stage's tool axis from -n, and the points inside the cone."""
+    axis, clipped = plan_axes(n, tp.xyz_mm[rows], group, OrientOptions().max_tilt_deg, smooth_mm,
+                              curve_mm, 0.0)
     return _deg(axis, -n), ~clipped
+
+
+def _tilt_off_plane(n: np.ndarray, tangent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tilt from vertical, and angle off the plane across the path (0: perpendicular to it), deg."""
+    tilt = np.degrees(np.arccos(np.clip(n[:, 2], -1, 1)))
+    return tilt, np.abs(90.0 - np.degrees(np.arccos(np.clip(np.sum(n * tangent, axis=1), -1, 1))))
 
 
 def _line(label: str, dev: np.ndarray, inside: np.ndarray) -> str:
@@ -111,7 +118,8 @@ def main() -> None:
     length = np.bincount(gid)
     pos = np.arange(len(group)) - start[gid]
     from_end = np.minimum(pos, length[gid] - 1 - pos)
-    dev, inside = _deviation(tp, rows, n, group, OrientOptions().smooth_mm, OrientOptions().curve_mm)
+    o = OrientOptions()
+    dev, inside = _deviation(tp, rows, n, group, o.smooth_mm, o.curve_mm)
     print(_line("all points", dev, inside))
     on_layer = same & last[1:]
     print(f"layer {lay.max()}: turn along the beads median {np.median(turn[on_layer]):.2f} deg, "
@@ -119,13 +127,13 @@ def main() -> None:
     for name, m in kinds.items():
         tm = same & m[1:]
         rm = triple & m[1:-1]
+        share = dev[inside & m].sum() / dev[inside].sum()
         print(f"{name}: {m.sum():,} points; turn along the beads median {np.median(turn[tm]):.2f} deg, "
               f"> 3 deg {np.mean(turn[tm] > 3):.0%}, > 10 deg {np.mean(turn[tm] > 10):.0%}; "
               f"reversing {reverses[rm].sum() / max(rm.sum(), 1):.1%} of {rm.sum():,} turning triples; "
-              + _line("axis", dev, inside & m) + f", {dev[inside & m].sum() / dev[inside].sum():.0%} of the sum")
+              + _line("axis", dev, inside & m) + f", {share:.0%} of the sum")
     tan = tangents(tp, rows)
-    off_plane = np.abs(90.0 - np.degrees(np.arccos(np.clip(np.sum(n * tan, axis=1), -1, 1))))
-    tilt = np.degrees(np.arccos(np.clip(n[:, 2], -1, 1)))
+    tilt, off_plane = _tilt_off_plane(n, tan)
     for k in range(5):
         m = raster & (from_end == k)
         print(f"  rasters, point {k} from the run's end: {m.sum():,} points, tilt {tilt[m].mean():.1f} deg, "
@@ -151,16 +159,17 @@ def main() -> None:
     v = up - tan[:, 2:3] * tan
     n_up = n.copy()
     n_up[wall] = v[wall] / np.linalg.norm(v[wall], axis=1, keepdims=True)
-    print(_line("what-if: every wall direction vertical across its track", *_deviation(
-        tp, rows, n_up, group, OrientOptions().smooth_mm, OrientOptions().curve_mm)))
+    print(_line("what-if: every wall direction vertical across its track",
+                *_deviation(tp, rows, n_up, group, o.smooth_mm, o.curve_mm)))
     t = time.perf_counter()
     fine = estimate_normals(tp, replace(NormalOptions(), noise_switch_mm=0.0))
     n_fine = fine.normal[np.argsort(fine.rows, kind="stable")]
-    dev_f, in_f = _deviation(tp, rows, n_fine, group, OrientOptions().smooth_mm, OrientOptions().curve_mm)
+    dev_f, in_f = _deviation(tp, rows, n_fine, group, o.smooth_mm, o.curve_mm)
+    tilt_f, off_f = _tilt_off_plane(n_fine, tan)
     for k in range(2):
         m = raster & (from_end == k)
-        print(f"  1 mm fit, rasters point {k} from the run's end: tilt {np.degrees(np.arccos(n_fine[m, 2])).mean():.1f} "
-              f"deg, off the plane across the path {np.abs(90 - np.degrees(np.arccos(np.sum(n_fine[m] * tan[m], 1)))).mean():.1f} deg")
+        print(f"  1 mm fit, rasters point {k} from the run's end: tilt {tilt_f[m].mean():.1f} deg, "
+              f"off the plane across the path {off_f[m].mean():.1f} deg")
     print(_line(f"what-if: the 1 mm fit, no noise switch ({time.perf_counter() - t:.1f} s), "
                 f"{(~in_f).sum():,} points outside the cone", dev_f, in_f))
     for smooth, curve in ((0.0, 2.0), (0.0, 1.0), (0.5, 0.5)):

@@ -128,11 +128,12 @@ def main() -> None:
         tm = same & m[1:]
         rm = triple & m[1:-1]
         share = dev[inside & m].sum() / dev[inside].sum()
+        back = reverses & rm
+        back_deg = float(np.median(both[back])) if back.any() else 0.0
         print(f"{name}: {m.sum():,} points; turn along the beads median {np.median(turn[tm]):.2f} deg, "
               f"> 3 deg {np.mean(turn[tm] > 3):.0%}, > 10 deg {np.mean(turn[tm] > 10):.0%}; "
-              f"reversing {reverses[rm].sum() / max(rm.sum(), 1):.1%} of {rm.sum():,} turning triples "
-              f"(their two turns add up to {np.median(both[reverses & rm]) if (reverses & rm).any() else 0:.1f} "
-              f"deg at the median); "
+              f"reversing {back.sum() / max(rm.sum(), 1):.1%} of {rm.sum():,} turning triples "
+              f"(their two turns add up to {back_deg:.1f} deg at the median); "
               + _line("axis", dev, inside & m) + f", {share:.0%} of the sum")
     tan = tangents(tp, rows)
     tilt, off_plane = _tilt_off_plane(n, tan)

@@ -110,10 +110,9 @@ def tangents(tp: Toolpath, rows: np.ndarray) -> np.ndarray:
 
 
 def _foot(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Nearest point to p on each segment a -> b (points along the last axis)."""
     ab = b - a
-    t = np.sum((p - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-18)
-    return a + np.clip(t, 0.0, 1.0)[..., None] * ab
+    t = np.sum((p - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-18)
+    return a + np.clip(t, 0.0, 1.0)[:, None] * ab
 
 
 @njit(cache=True, nogil=True)
@@ -154,9 +153,9 @@ def _pick_kernel(xyz, extrude, rows, tangent, p, t, p_rows, jj, valid, alongside
             r = rows[c]
             # offset from the candidate's track: its nearest point on the segments into and out
             # of the candidate (a track's long chords are as near as a dense track's vertices)
-            foot[0], foot[1], foot[2] = xyz[r, 0], xyz[r, 1], xyz[r, 2]
-            d2 = (px - foot[0]) ** 2 + (py - foot[1]) ** 2 + (pz - foot[2]) ** 2
             x0, y0, z0 = xyz[r, 0], xyz[r, 1], xyz[r, 2]
+            foot[0], foot[1], foot[2] = x0, y0, z0
+            d2 = (px - x0) ** 2 + (py - y0) ** 2 + (pz - z0) ** 2
             if extrude[r] and r > 0:
                 d2 = _nearer_foot(px, py, pz, x0, y0, z0, xyz[r - 1, 0], xyz[r - 1, 1],
                                   xyz[r - 1, 2], foot, d2)
@@ -236,7 +235,7 @@ def from_beneath(tp: Toolpath, rows: np.ndarray, query: np.ndarray, tangent: np.
     r = np.empty(len(p), np.int64)
     found = np.empty(len(p), bool)
     fallback = np.empty((len(p), 3))
-    # in chunks: the (chunk, k, 3) candidate arrays stay bounded on a million-point spiral
+    # in chunks: the (chunk, k) neighbour lists stay bounded on a million-point spiral
     for c in range(0, len(p), _CHUNK):
         sl = slice(c, c + _CHUNK)
         r[sl], found[sl], fallback[sl] = _pick_beneath(tp, rows, tree, tangent, p[sl], t[sl],

@@ -432,3 +432,16 @@ def test_cam_stack_passes_keep_exact_normals_and_turn_smoothly_along_the_beads()
     on_rows, on_loops = along & raster[1:], along & loop[1:]
     assert np.percentile(turn[on_rows], 99) <= np.percentile(turn_exact[on_rows], 99) + 0.2
     assert np.percentile(turn[on_loops], 99) <= 1.0, np.percentile(turn[on_loops], 99)
+
+
+def test_wall_directions_do_not_depend_on_the_chunk_they_are_weighed_in(monkeypatch):
+    """The walls stage weighs its points' candidates in chunks (bounded memory on a long spiral):
+    chunks of 100 points give the directions of one chunk for all."""
+    from cam_parts import cam_stack
+    from planner.normals import walls
+    tp = cam_stack(n_layers=3).toolpath
+    whole = estimate_normals(tp)
+    monkeypatch.setattr(walls, "_CHUNK", 100)
+    chunked = estimate_normals(tp)
+    assert whole.wall.sum() > 200
+    assert np.array_equal(whole.normal, chunked.normal)

@@ -176,6 +176,20 @@ def test_dome_meeting_the_bed_keeps_1_mm_by_per_row_orientations(spacing_mm):
     assert np.array_equal(out.branch, traj.branch)
 
 
+def test_a_small_cone_leaves_what_it_cannot_clear_listed():
+    """Under --max-tilt 10 the dome's rim rows (clear only at 28-40 deg) cannot be leaned clear:
+    the avoidance tries the cone's edge (its grids are in degrees for a 40 deg cone and had no
+    tilt left to try: an IndexError, exit 1) and leaves those rows listed, inside the cone."""
+    cell = load_cell()
+    tp, nr = cp.dome_on_bed(layers=1, spacing_mm=4.0)
+    oo = OrientOptions(max_tilt_deg=10)
+    traj, _ = plan_orientation(tp, nr, cell, oo)
+    opts = PlanOptions(orient=oo, collision=CollisionOptions(enabled=True, clearance_mm=1.0))
+    out, rep, _ = _collision_stage(traj, cell, opts)
+    assert rep.unresolved_count > 0
+    assert np.all(out.tilt_deg <= 10 + 1e-6)
+
+
 def _plans_clear(cell, traj, opts, limit_mm):
     """The stage's plan of traj has no row under limit_mm (measured anew on the plan's poses)."""
     out, rep, _ = _collision_stage(traj, cell, opts)

@@ -53,7 +53,7 @@ def _candidates(normal: np.ndarray, max_tilt_deg: float, tilts_deg, azimuths_deg
     u[flat] = [1.0, 0.0, 0.0]
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     v = np.cross([0.0, 0.0, 1.0], u)
-    tilt = np.radians([t for t in tilts_deg if t <= max_tilt_deg + 1e-9])
+    tilt = np.radians(_cone_tilts(tilts_deg, max_tilt_deg))
     az = np.radians(azimuths_deg)
     T, A = np.meshgrid(tilt, az, indexing="ij")
     T, A = T.ravel(), A.ravel()
@@ -195,9 +195,17 @@ def reorient_stretch(rows: np.ndarray, core: np.ndarray, free_ends: tuple[bool, 
     return got, tried + n
 
 
+def _cone_tilts(tilts_deg, max_tilt_deg: float) -> list:
+    """A grid's tilts inside the cone, and the cone's edge itself (where a lean clears most;
+    under a small --max-tilt the only lean left: the grids are in degrees for a 40 deg cone)."""
+    inside = [t for t in tilts_deg if t <= max_tilt_deg + 1e-9]
+    if np.isfinite(max_tilt_deg) and not any(abs(t - max_tilt_deg) <= 1e-9 for t in inside):
+        inside.append(max_tilt_deg)
+    return inside
+
+
 def _grid_size(o: ReorientOptions, max_tilt_deg: float) -> int:
-    return (len([t for t in o.tilts_deg if t <= max_tilt_deg + 1e-9]) * len(o.azimuths_deg)
-            * len(o.spins_deg))
+    return len(_cone_tilts(o.tilts_deg, max_tilt_deg)) * len(o.azimuths_deg) * len(o.spins_deg)
 
 
 def _search(rows, at, core, free_ends, traj, R, q, d, ideal, s_mm, limit_m, max_tilt_deg, ik,

@@ -324,7 +324,7 @@ def local_client(workers: int | None = None):
     from distributed import Client, LocalCluster
     n = workers or os.cpu_count() or 1
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           host="127.0.0.1", dashboard_address=None)
+                           host="127.0.0.1", dashboard_address=":0")
     return Client(cluster)
 
 

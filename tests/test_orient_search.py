@@ -322,7 +322,7 @@ def test_blocks_planned_on_dask_workers_give_the_same_plan(dome_example):
     assert rep.refined_points > 0 and rep.unreachable_count == 0
     assert rep.points > 4 * opts.block_points          # several blocks for the workers
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster, \
+                                  dashboard_address=":0") as cluster, \
             distributed.Client(cluster) as client:
         traj2, rep2 = plan_orientation(tp, nr, small, opts, client=client)
         assert len(client.scheduler_info()["workers"]) == 2

@@ -742,7 +742,10 @@ class _Reader:
         moved = moved_xy | (np.abs(d[:, 2]) > _MOVE_EPS_MM)
         extrude = moved & (r_e > 0.0)
         if not extrude.any():
-            raise self.error("no extrusion moves in file (no move with a positive E step)", None)
+            still = int(((r_e > 0.0) & ~moved).sum())
+            why = (f"{still} positive E steps, all at a standstill: primes in place" if still
+                   else "no move with a positive E step")
+            raise self.error(f"no extrusion moves in file ({why})", None)
 
         if marker_lines.size:
             layer = (np.searchsorted(marker_lines, r_line, side="right") - 1).astype(np.int32)

@@ -26,6 +26,7 @@ def _run(capsys, args):
     (HEAD + "G1 X10 Y10 E1\nG1 X nan Y4 E2\n", 6, ""),
     (HEAD + "G1 X10 Y10 E1\nG1 X1000000000 Y4 E2\n", 6, ""),
     (HEAD + "G1 X10 Y10 Z5\n", None, "extrusion"),
+    (HEAD + "G1 X10 Y10 F600\nG1 E2\nG1 E4\n", None, "2 positive E steps, all at a standstill"),
     ("", None, "empty"),
 ])
 @pytest.mark.parametrize("command", ["normals", "plan"])

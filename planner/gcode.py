@@ -42,7 +42,7 @@ Choices a user may need to know:
   kept in Toolpath.firmware_retract (+1 a retraction, -1 a prime after the move before them);
   the firmware's length is not in the file (M207 is not read): planner/retract.py uses the
   planner's retract length for it.
-- Not interpreted: tool changes (T, no tool offsets), G2/G3 turn counts (P), G2/G3 outside the XY plane (an error),
+- Not interpreted: tool changes (T, no tool offsets: a file using two tools or more gets a warning), G2/G3 turn counts (P), G2/G3 outside the XY plane (an error),
   exponents in numbers ("X1e5" reads as X1 E5, as Marlin reads it), a ';' inside a '( )' comment
   ends nothing for the code but starts the text used for role comments.
 """
@@ -326,6 +326,8 @@ class _Reader:
         self._text_id: dict[bytes, int] = {}
         self.blank = True
         self.macros: dict[str, list[int]] = {}     # macro name -> [count, first line]
+        self.tool_line: list[np.ndarray] = []      # T<n> commands: line, tool number
+        self.tool_num: list[np.ndarray] = []
         self.notes: list[str] = []                 # warnings found while converting
 
     def error(self, message: str, line: int | None) -> InputError:
@@ -387,6 +389,10 @@ class _Reader:
         kind[m] = _CMD_LUT[1, num[m]]
         cont = (_LETTER_COL[cletter] >= 0) & _IS_NUM[nxt[:, 0]]   # "X10 Y5", "F1800": modal
         kind[cont] = K_CONT
+        tool = plain & (cletter == 84)
+        if tool.any():
+            self.tool_line.append(cline[tool].astype(np.int64) + l0 + 1)
+            self.tool_num.append(num[tool])
         keep = kind >= 0
         ev_line, ev_kind = cline[keep], kind[keep].astype(np.int8)
         if (ev_kind == K_BADUNITS).any():
@@ -810,6 +816,7 @@ class _Reader:
             firmware = np.zeros(r_line.size, np.int16)
             np.add.at(firmware, at, self.fw_sign)
         warn.extend(self._macro_warnings())
+        warn.extend(self._tool_change_warnings())
         warn.extend(self.notes)
         if self.machine is not None and not rot_cols:
             warn.append(f"machine '{self.machine.name}' given, but the file has no rotary words "
@@ -822,6 +829,20 @@ class _Reader:
             line=r_line.astype(np.int64), source=self.source, dialect=name,
             warnings=tuple(warn), tool_dir=tool_dir, dwell_s=dwell_s,
             firmware_retract=firmware)
+
+    def _tool_change_warnings(self) -> list[str]:
+        """A multi-tool file (an MMU or tool changer print) is planned with the one nozzle of
+        the cell: its tools' offsets and extruders are not switched."""
+        if not self.tool_line:
+            return []
+        line, num = np.concatenate(self.tool_line), np.concatenate(self.tool_num)
+        tools = np.unique(num)
+        if tools.size < 2:
+            return []
+        first = int(line[np.argmax(num != num[0])])
+        return [f"tool changes: {', '.join(f'T{int(t)}' for t in tools)} (the first change at "
+                f"line {first}): planned with the cell's one nozzle; tool offsets and extruders "
+                f"are not switched"]
 
     def _macro_warnings(self) -> list[str]:
         if not self.macros:

@@ -49,6 +49,18 @@ PRINT_END
 """
 
 
+def test_a_second_tool_is_named_in_a_warning():
+    """An MMU / tool-changer file is planned with the cell's one nozzle: the user is told which
+    tools it uses and where it first changes; a file that only selects T0 says nothing."""
+    body = "G21\nG90\nM83\nT0\nG1 Z0.3 F600\nG1 X0 Y0 F3000\nG1 X10 Y0 E0.5 F1200\n"
+    one = parse_gcode_text(body + "G1 X20 Y0 E0.5\n")
+    assert not [w for w in one.warnings if w.startswith("tool changes")]
+    two = parse_gcode_text(body + "T1\nG1 X20 Y0 E0.5\nT0\nG1 X30 Y0 E0.5\n")
+    w = [w for w in two.warnings if w.startswith("tool changes")]
+    assert len(w) == 1 and "T0, T1" in w[0] and "line 8" in w[0]
+    assert two.extrude.sum() == 3          # every tool's moves are still planned
+
+
 def test_klipper_macros_skipped_with_one_warning_and_gcode_offset_shifts_z():
     tp = parse_gcode_text(_KLIPPER)
     macro = [w for w in tp.warnings if w.startswith("macros skipped")]

@@ -193,6 +193,10 @@ def test_a_run_that_needs_a_split_is_split(cell):
     assert dup.size == rep.run_splits
     assert not traj.extrude[dup].any()                        # the robot stops, extruder off
     assert (traj.run[dup + 1] != traj.run[dup - 1]).all()     # the rest is a run of its own
+    # no piece is a few points between two stops (a split search that crept along the run a
+    # point at a time stopped the bead every second point)
+    pieces = np.split(np.arange(len(traj)), np.concatenate((dup, dup)))
+    assert min(len(p) for p in pieces if len(p) > 1) >= 9
     lim = Limits.of(cell.robot, 5.0, 10.0)
     assert (slack_deg(traj.q_rad, lim) >= 0).all()
     # each part is one continuous motion (no flip, no branch change inside it): the largest
@@ -318,7 +322,7 @@ def test_blocks_planned_on_dask_workers_give_the_same_plan(dome_example):
     assert rep.refined_points > 0 and rep.unreachable_count == 0
     assert rep.points > 4 * opts.block_points          # several blocks for the workers
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster, \
+                                  dashboard_address=":0") as cluster, \
             distributed.Client(cluster) as client:
         traj2, rep2 = plan_orientation(tp, nr, small, opts, client=client)
         assert len(client.scheduler_info()["workers"]) == 2

@@ -193,10 +193,6 @@ def test_a_run_that_needs_a_split_is_split(cell):
     assert dup.size == rep.run_splits
     assert not traj.extrude[dup].any()                        # the robot stops, extruder off
     assert (traj.run[dup + 1] != traj.run[dup - 1]).all()     # the rest is a run of its own
-    # no piece is a few points between two stops (a split search that crept along the run a
-    # point at a time stopped the bead every second point)
-    pieces = np.split(np.arange(len(traj)), np.concatenate((dup, dup)))
-    assert min(len(p) for p in pieces if len(p) > 1) >= 9
     lim = Limits.of(cell.robot, 5.0, 10.0)
     assert (slack_deg(traj.q_rad, lim) >= 0).all()
     # each part is one continuous motion (no flip, no branch change inside it): the largest

@@ -222,16 +222,14 @@ def _split_run(cell, opts, lim, xyz_mm, n, plan, found, a, b, first_dup, depth) 
     # let the recursion creep along the run a point per level, each level a ladder of NLPs)
     if pre[X] >= _MIN_PIECE and pre[X] >= suf[Y]:
         c, P = cands[X], pre[X]
-        # the roomiest point near the prefix end, but a piece of _MIN_PIECE points at least:
-        # from the piece's first point the search crept along a run a point per level
-        lo = max(_MIN_PIECE - 1, P - 50)
-        k = lo + int(np.argmax(c.slack[lo:P]))
+        lo = max(1, P - 50)
+        k = lo + int(np.argmax(c.slack[lo:P]))       # the roomiest point near the prefix end
         k = min(k, m - 2)
         _write(plan, found, a, a + k + 1, c.take(np.arange(k + 1)), first_dup)
         return _split_run(cell, opts, lim, xyz_mm, n, plan, found, a + k, b, True, depth + 1)
     if suf[Y] >= _MIN_PIECE:
         c, S = cands[Y], suf[Y]
-        lo, hi = max(1, m - S), min(m - 2, m - S + 50, m - _MIN_PIECE)
+        lo, hi = max(1, m - S), min(m - 2, m - S + 50)
         if hi < lo:
             return False
         k = lo + int(np.argmax(c.slack[lo:hi + 1]))

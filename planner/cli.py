@@ -377,8 +377,8 @@ def _add_plan(sub) -> None:
                         "the joint and wrist margins, then cycle time; default), cycle (shortest "
                         "cycle time), speed (most of the path at the feed)")
     g.add_argument("--scheduler", metavar="ADDR",
-                   help="Dask scheduler (tcp://host:8786) whose workers plan the orientation's "
-                        "blocks of runs (the fast path and the repair) and score --place auto "
+                   help="Dask scheduler (tcp://host:8786) whose workers run the orientation's "
+                        "CasADi repair (in pieces of whole runs) and score --place auto "
                         "candidates in parallel; the plan is the same as in one process")
     g.add_argument("--workers", type=int, metavar="N",
                    help="as --scheduler, on a LocalCluster of N worker processes started for "

@@ -308,21 +308,24 @@ def test_monotone_feasibility(part, cell_name, robot, where):
 
 
 def test_blocks_planned_on_dask_workers_give_the_same_plan(dome_example):
-    """`nps plan --workers N` / `--scheduler`: the blocks of runs go through the fast path and
-    the repair on Dask workers; the plan must be the one of a single process, repair included."""
+    """`nps plan --workers N` / `--scheduler`: the repair goes out to Dask workers in pieces of
+    whole runs; the plan must be the one of a single process, repair included."""
     distributed = pytest.importorskip("distributed")
     tp, nr = dome_example
     small = load_cell(None, robot="irb1200")
-    opts = OrientOptions(place="-1225,0", max_tilt_deg=10.0, block_points=1500)
-    traj, rep = plan_orientation(tp, nr, small, opts)
-    assert rep.refined_points > 0 and rep.unreachable_count == 0
-    assert rep.points > 4 * opts.block_points          # several blocks for the workers
+    # several blocks of runs, and one block (the repair then still goes out in pieces of runs)
+    cases = [OrientOptions(place="-1225,0", max_tilt_deg=10.0, block_points=1500),
+             OrientOptions(place="-1225,0", max_tilt_deg=10.0)]
+    alone = [plan_orientation(tp, nr, small, opts) for opts in cases]
+    assert alone[0][1].refined_points > 0 and alone[0][1].unreachable_count == 0
+    assert alone[0][1].points > 4 * cases[0].block_points
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=":0") as cluster, \
             distributed.Client(cluster) as client:
-        traj2, rep2 = plan_orientation(tp, nr, small, opts, client=client)
+        spread = [plan_orientation(tp, nr, small, opts, client=client) for opts in cases]
         assert len(client.scheduler_info()["workers"]) == 2
-    assert np.array_equal(traj.q_rad, traj2.q_rad, equal_nan=True)
-    assert np.array_equal(traj.quat_wxyz, traj2.quat_wxyz)
-    assert (rep2.refined_points, rep2.refine_windows, rep2.repair_points_fixed) == \
-        (rep.refined_points, rep.refine_windows, rep.repair_points_fixed)
+    for (traj, rep), (traj2, rep2) in zip(alone, spread):
+        assert np.array_equal(traj.q_rad, traj2.q_rad, equal_nan=True)
+        assert np.array_equal(traj.quat_wxyz, traj2.quat_wxyz)
+        assert (rep2.refined_points, rep2.refine_windows, rep2.repair_points_fixed) == \
+            (rep.refined_points, rep.refine_windows, rep.repair_points_fixed)

@@ -63,6 +63,16 @@ class RunPlan:
 def attempt(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.ndarray,
             group: np.ndarray, strategy: Strategy = Strategy()) -> RunPlan:
     """axis -> spin and branch -> joints -> repair for a set of whole runs."""
+    plan, axis = fast_path(cell, opts, lim, xyz_mm, n, group, strategy)
+    if strategy.repair and opts.refine and opts.method == "optimize":
+        plan = repaired(cell, opts, lim, xyz_mm, group, plan, axis, strategy.repair_grow)
+    return plan
+
+
+def fast_path(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.ndarray,
+              group: np.ndarray, strategy: Strategy = Strategy()) -> tuple[RunPlan, np.ndarray]:
+    """axis -> spin and branch -> joints for a set of whole runs; also the axes the axis stage
+    chose (what the repair stays near)."""
     robot = cell.robot
     xyz_m = xyz_mm * 1e-3
     ds = arc_steps_mm(xyz_mm, group)
@@ -97,26 +107,33 @@ def attempt(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.nd
         R = tool_rotation(axis, spin)
         q = ik_on_branch(cell, xyz_m, R, branch)
     q = finish_joints(q, group, lim)
-    refined = np.zeros(N, bool)
-    counts = RepairCounts()
-    if strategy.repair and opts.refine and opts.method == "optimize":
-        budget = RepairBudget(below_deg=opts.refine_below_deg, window=opts.window,
-                              overlap=opts.overlap, grow=strategy.repair_grow)
-        weights = RefineWeights(axis_smooth_mm=max(3.0 * opts.smooth_mm, 0.5))
-        q, refined, counts = repair(cell, lim, q, xyz_m, axis, group, ds, branch,
-                                    opts.max_tilt_deg, budget, weights)
-        if refined.any():
-            T = kin.fk(robot, q[refined]) @ np.asarray(cell.tool.tcp, float)
-            R = R.copy()
-            R[refined] = (np.linalg.inv(np.asarray(cell.wobj, float)) @ T)[:, :3, :3]
-    return RunPlan(R, q, branch, slack_deg(q, lim), refined, stations, counts)
+    return (RunPlan(R, q, branch, slack_deg(q, lim), np.zeros(N, bool), stations,
+                    RepairCounts()), axis)
+
+
+def repaired(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, group: np.ndarray,
+             plan: RunPlan, axis: np.ndarray, grow: int = 2) -> RunPlan:
+    """The fast path's plan of whole runs with the CasADi repair on its points below the
+    margin. Runs are repaired independently: any set of whole runs gives the same joints."""
+    budget = RepairBudget(below_deg=opts.refine_below_deg, window=opts.window,
+                          overlap=opts.overlap, grow=grow)
+    weights = RefineWeights(axis_smooth_mm=max(3.0 * opts.smooth_mm, 0.5))
+    ds = arc_steps_mm(xyz_mm, group)
+    q, refined, counts = repair(cell, lim, plan.q, xyz_mm * 1e-3, axis, group, ds, plan.branch,
+                                opts.max_tilt_deg, budget, weights)
+    R = plan.R
+    if refined.any():
+        T = kin.fk(cell.robot, q[refined]) @ np.asarray(cell.tool.tcp, float)
+        R = R.copy()
+        R[refined] = (np.linalg.inv(np.asarray(cell.wobj, float)) @ T)[:, :3, :3]
+    return RunPlan(R, q, plan.branch, slack_deg(q, lim), refined, plan.stations, counts)
 
 
 def plan_orientation(tp: Toolpath, normals, cell, opts: OrientOptions = OrientOptions(),
                      progress: Progress = None, client=None) -> tuple[Trajectory, OrientReport]:
     """Tool pose and joints for every row of `normals` (extrusion points incl. run starts).
-    With a Dask `client` the blocks of whole runs go through the fast path and the repair on its
-    workers (the same blocks as in one process, so the same plan)."""
+    With a Dask `client` the repair runs on its workers, in pieces of whole runs (the runs are
+    repaired independently, so the plan is the one of a single process)."""
     from .search import search
     opts.validate()
     if opts.max_dev_deg is None:    # the file's own tool directions are followed, estimates not
@@ -144,19 +161,16 @@ def plan_orientation(tp: Toolpath, normals, cell, opts: OrientOptions = OrientOp
                    np.zeros(N, bool), 0, RepairCounts())
     cuts = blocks(group, opts.block_points)
     strategy = Strategy(method=opts.method)
-    if client is not None and len(cuts) > 1:
-        futures = [client.submit(attempt, cell, opts, lim, xyz_mm[a:b], n[a:b], group[a:b],
-                                 strategy, pure=False) for a, b in cuts]
-        outs = (f.result() for f in futures)
+    if client is None:
+        for a, b in cuts:
+            out = attempt(cell, opts, lim, xyz_mm[a:b], n[a:b], group[a:b], strategy)
+            plan.put(np.arange(a, b), out)
+            plan.stations += out.stations
+            plan.counts.add(out.counts)
+            if progress:
+                progress(b, N)
     else:
-        outs = (attempt(cell, opts, lim, xyz_mm[a:b], n[a:b], group[a:b], strategy)
-                for a, b in cuts)
-    for (a, b), out in zip(cuts, outs):
-        plan.put(np.arange(a, b), out)
-        plan.stations += out.stations
-        plan.counts.add(out.counts)
-        if progress:
-            progress(b, N)
+        _on_workers(client, cell, opts, lim, xyz_mm, n, group, cuts, strategy, plan, progress)
     stage_s["fast"] = time.perf_counter() - t
 
     # the runs that still fail: further strategies, then splits
@@ -198,6 +212,46 @@ def plan_orientation(tp: Toolpath, normals, cell, opts: OrientOptions = OrientOp
                      cell.robot, br, group[order_rows], dup, plan, found, code, alone, tp,
                      rows, order_rows, xyz_mm, stage_s, time.perf_counter() - t0)
     return traj, report
+
+
+def _on_workers(client, cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray,
+                n: np.ndarray, group: np.ndarray, cuts: list, strategy: Strategy,
+                plan: RunPlan, progress: Progress = None) -> None:
+    """The fast path block by block here (it is cheap), then the repair on the Dask workers in
+    pieces of whole runs holding about equal shares of the points below the margin (the repair
+    is most of the work, and it sits where the cell is hard, not evenly over the blocks). The
+    runs are repaired independently, so the plan is the one of a single process."""
+    N = len(group)
+    axis = np.empty((N, 3))
+    for a, b in cuts:
+        out, ax = fast_path(cell, opts, lim, xyz_mm[a:b], n[a:b], group[a:b], strategy)
+        plan.put(np.arange(a, b), out)
+        plan.stations += out.stations
+        axis[a:b] = ax
+    if not (opts.refine and opts.method == "optimize"):
+        return
+    starts, lengths = group_bounds(group)
+    bad = np.add.reduceat((plan.slack < opts.refine_below_deg).astype(np.int64), starts)
+    if not bad.any():
+        return
+    workers = max(1, len(client.scheduler_info().get("workers", {})))
+    # a few pieces per worker, so that one long hard run does not leave the others idle
+    share = np.cumsum(bad) / bad.sum()
+    piece_of_run = np.minimum((share * 4 * workers - 1e-9).astype(np.int64), 4 * workers - 1)
+    pieces = []
+    for k in np.unique(piece_of_run[bad > 0]):
+        runs = np.flatnonzero(piece_of_run == k)
+        a, b = int(starts[runs[0]]), int(starts[runs[-1]] + lengths[runs[-1]])
+        pieces.append((a, b))
+    futures = [client.submit(repaired, cell, opts, lim, xyz_mm[a:b], group[a:b],
+                             plan.take(np.arange(a, b)), axis[a:b], strategy.repair_grow,
+                             pure=False) for a, b in pieces]
+    for i, ((a, b), f) in enumerate(zip(pieces, futures)):
+        out = f.result()
+        plan.put(np.arange(a, b), out)
+        plan.counts.add(out.counts)
+        if progress:
+            progress(N * (i + 1) // len(pieces), N)
 
 
 def _with_splits(N: int, splits: dict) -> tuple[np.ndarray, np.ndarray]:

@@ -329,3 +329,17 @@ def test_blocks_planned_on_dask_workers_give_the_same_plan(dome_example):
         assert np.array_equal(traj.quat_wxyz, traj2.quat_wxyz)
         assert (rep2.refined_points, rep2.refine_windows, rep2.repair_points_fixed) == \
             (rep.refined_points, rep.refine_windows, rep.repair_points_fixed)
+
+
+def test_repair_windows_stay_inside_the_run_of_their_bad_points():
+    """A bad point near the end of its run pads its window inside that run only: the next run
+    has nothing to repair, and a run's windows must not depend on its neighbours (the repair
+    is farmed out in pieces of runs, and each piece must give the single process's joints)."""
+    from planner.orient.repair import windows
+    group = np.repeat([0, 1, 2], [30, 30, 30])
+    bad = np.zeros(90, bool)
+    bad[[28, 61]] = True
+    got = windows(bad, group, window=200, overlap=50, pad=10)
+    assert [(int(a), int(b)) for a, b in got] == [(18, 30), (60, 72)]
+    for a, b in got:
+        assert np.unique(group[a:b]).size == 1

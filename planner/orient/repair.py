@@ -171,8 +171,13 @@ def windows(bad: np.ndarray, group: np.ndarray, window: int, overlap: int,
     if not bad.any():
         return []
     idx = np.flatnonzero(bad)
-    lo = np.maximum(idx - pad, 0)
-    hi = np.minimum(idx + pad + 1, n)
+    # the padding stays inside the bad point's run: a neighbouring run has nothing to repair
+    # there, and the windows of a run depend on that run alone (runs are repaired independently)
+    starts = np.flatnonzero(np.concatenate(([True], group[1:] != group[:-1])))
+    ends = np.concatenate((starts[1:], [n]))
+    k = np.searchsorted(starts, idx, side="right") - 1
+    lo = np.maximum(idx - pad, starts[k])
+    hi = np.minimum(idx + pad + 1, ends[k])
     d = np.zeros(n + 1, int)
     np.add.at(d, lo, 1)
     np.add.at(d, hi, -1)

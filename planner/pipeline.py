@@ -24,6 +24,7 @@ from .gcode import read_gcode, z_drops
 from .normals import NormalOptions, Normals, estimate_normals
 from .orient import OrientOptions, OrientReport, plan_orientation
 from .progress import Progress
+from .refit import MoveLimits
 from .reduce import (ReduceOptions, ReduceReport, reduce_points, slowed_move_caps,
                      undo_too_fast)
 from .retract import ActionReport, add_standstill_actions, primes_as_standstill, stand_rows
@@ -268,7 +269,11 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
         traj, _ = primes_as_standstill(traj, tp)     # primes written as nanometre moves
         stand = dwell.standing_seconds(tp, traj)     # G4 dwells: where the robot stands
         traj = dwell.split_runs(traj, stand)
-        traj, reduction = reduce_points(traj, opts.reduce, fk=lambda q: tcp_fk(cell, q))
+        lim = timing_setup(cell, opts)[0]
+        motion = MoveLimits(lim.vel_rad_s * lim.vel_scale, lim.acc_rad_s2, lim.tcp_acc_m_s2,
+                            lim.blend_radius_m)
+        traj, reduction = reduce_points(traj, opts.reduce, fk=lambda q: tcp_fk(cell, q),
+                                        motion=motion)
         stage_s["reduce"] = time.perf_counter() - t
     t = time.perf_counter()
     traj, crep, part = _collision_stage(traj, cell, opts, full)

@@ -40,7 +40,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .errors import InputError
-from .refit import FkFn, Refit, ragged, refit_short_moves
+from .refit import FkFn, MoveLimits, Refit, ragged, refit_short_moves
 from .timing import _MIN_SEG_M, slerp  # the timing stage's interpolation and shortest path
 from .trajectory import Trajectory
 
@@ -273,10 +273,12 @@ def _short_passes(p: _Path, keep: np.ndarray, interior: np.ndarray, opts: Reduce
 
 
 def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions(),
-                  fk: FkFn | None = None) -> tuple[Trajectory, ReduceReport]:
+                  fk: FkFn | None = None,
+                  motion: MoveLimits | None = None) -> tuple[Trajectory, ReduceReport]:
     """The orient stage's trajectory with interior run targets merged (see the module notes);
     with the robot's forward kinematics `fk` (joints (K,6) -> TCP xyz, quat in the wobj frame)
-    chains of short moves are also refit with new targets (planner/refit.py)."""
+    chains of short moves are also refit with new targets (planner/refit.py), their time
+    estimated with the joints' limits `motion` where given."""
     opts.validate()
     M = len(traj)
     ext = np.asarray(traj.extrude, bool)
@@ -307,7 +309,7 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions(),
         rf = refit_short_moves(p, idx, fields["feed_m_s"], fields["extrude"], interior,
                                np.asarray(traj.q_rad, float), fk, opts.path_tol_mm * 1e-3,
                                np.radians(opts.orient_tol_deg), opts.rate_tol,
-                               opts.min_move_ms * 1e-3, E_RESOLUTION_MM)
+                               opts.min_move_ms * 1e-3, E_RESOLUTION_MM, motion)
         if rf.a.size:
             fields = _with_refit(traj, fields, rf)
     # a short move that no merge within tolerance removes keeps its geometry and gets a feed

@@ -79,6 +79,98 @@ class Refit:
                      zi, z, zi, 0.0, 0.0)
 
 
+@dataclass(frozen=True)
+class MoveLimits:
+    """What the timing stage bounds a move by, for the refit's estimate of a polyline's time:
+    joint velocity and acceleration, the TCP's tangential acceleration, the corner blend's
+    largest half-width (planner/timing.py's path model)."""
+    vel_rad_s: np.ndarray
+    acc_rad_s2: np.ndarray
+    tcp_acc_m_s2: float
+    blend_m: float
+
+
+def _corner_speed(d_in: np.ndarray, d_out: np.ndarray, l_in: np.ndarray, l_out: np.ndarray,
+                  lim: MoveLimits) -> np.ndarray:
+    """Fastest path speed through a vertex between moves of joint slopes d_in, d_out (rad per
+    m): the timing stage blends the corner over a half-width w (the blend radius or half the
+    shorter move), where q'' = (d_out - d_in) / 2w times the speed squared must stay within
+    the joints' accelerations."""
+    w = np.minimum(lim.blend_m, 0.5 * np.minimum(l_in, l_out))
+    dd = np.abs(d_out - d_in)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v2 = np.where(dd > 0, 2.0 * w[:, None] * lim.acc_rad_s2 / np.where(dd > 0, dd, 1.0),
+                      np.inf).min(axis=1)
+    return np.sqrt(v2)
+
+
+def _move_times(length: np.ndarray, dq: np.ndarray, feed: np.ndarray, v_a: np.ndarray,
+                v_b: np.ndarray, lim: MoveLimits) -> np.ndarray:
+    """Least time of straight moves (length, joint change dq) at most at feed and at the joint
+    velocities, from speed v_a to v_b at most, with the tangential acceleration the TCP and the
+    joints allow (a trapezoid, or a triangle where the move is too short to reach the top)."""
+    L = np.maximum(length, 1e-9)
+    d = np.abs(dq) / L[:, None]
+    with np.errstate(divide="ignore"):
+        top = np.minimum(feed, np.where(d > 0, lim.vel_rad_s / np.where(d > 0, d, 1.0),
+                                        np.inf).min(axis=1))
+        acc = np.minimum(lim.tcp_acc_m_s2,
+                         np.where(d > 0, lim.acc_rad_s2 / np.where(d > 0, d, 1.0),
+                                  np.inf).min(axis=1))
+    va, vb = np.minimum(v_a, top), np.minimum(v_b, top)
+    # an end speed the move cannot reach from the other within its length is not reached
+    va = np.minimum(va, np.sqrt(vb * vb + 2 * acc * L))
+    vb = np.minimum(vb, np.sqrt(va * va + 2 * acc * L))
+    peak2 = 0.5 * (va * va + vb * vb) + acc * L
+    tri = peak2 <= top * top
+    vp = np.sqrt(np.minimum(peak2, top * top))
+    t_tri = (2 * vp - va - vb) / acc
+    cruise = L - (2 * top * top - va * va - vb * vb) / (2 * acc)
+    t_trap = (2 * top - va - vb) / acc + np.maximum(cruise, 0.0) / top
+    return np.where(tri, t_tri, t_trap)
+
+
+def polyline_time(q: np.ndarray, x: np.ndarray, start: np.ndarray, n: np.ndarray,
+                  feed: np.ndarray, before: tuple, after: tuple, lim: MoveLimits,
+                  min_s: float) -> np.ndarray:
+    """Estimated time of each polyline (vertices q / x from start[c], n[c] moves; feed per
+    move), every move at least min_s: each vertex's speed bounded by its corner (inner
+    vertices, and the ends against the moves before / after the polyline, `before` / `after`
+    = (joints, position) of the vertex beyond, NaN where the robot stands there), each move a
+    trapezoid between its vertices' speeds. A refit that adds vertices where the joints turn
+    then shows what they cost, which the length over the feed does not."""
+    m_owner = np.repeat(np.arange(n.size), n)
+    m_j = np.arange(m_owner.size) - np.repeat(np.cumsum(n) - n, n)
+    va_i = start[m_owner] + m_j
+    dq = q[va_i + 1] - q[va_i]
+    length = np.linalg.norm(x[va_i + 1] - x[va_i], axis=1)
+    d = dq / np.maximum(length, 1e-9)[:, None]
+    # speed at each move's start vertex: the corner with the move before (inside the
+    # polyline, or the one arriving from `before`)
+    mv_start = np.cumsum(n) - n
+    first = np.zeros(m_owner.size, bool)
+    first[mv_start] = True
+    qb, xb = before
+    lb = np.linalg.norm(x[start] - xb, axis=1)
+    db = (q[start] - qb) / np.maximum(lb, 1e-9)[:, None]
+    qa, xa = after
+    last_v = start + n
+    la = np.linalg.norm(xa - x[last_v], axis=1)
+    da = (qa - q[last_v]) / np.maximum(la, 1e-9)[:, None]
+    d_prev = np.where(first[:, None], db[m_owner], np.roll(d, 1, axis=0))
+    l_prev = np.where(first, lb[m_owner], np.roll(length, 1))
+    v_a = _corner_speed(d_prev, d, l_prev, length, lim)
+    v_a = np.where(first & ~np.isfinite(lb[m_owner]), 0.0, np.nan_to_num(v_a, nan=0.0))
+    lastm = np.zeros(m_owner.size, bool)
+    lastm[mv_start + n - 1] = True
+    d_next = np.where(lastm[:, None], da[m_owner], np.roll(d, -1, axis=0))
+    l_next = np.where(lastm, la[m_owner], np.roll(length, -1))
+    v_b = _corner_speed(d, d_next, length, l_next, lim)
+    v_b = np.where(lastm & ~np.isfinite(la[m_owner]), 0.0, np.nan_to_num(v_b, nan=0.0))
+    t = np.maximum(min_s, _move_times(length, dq, feed, v_a, v_b, lim))
+    return np.bincount(m_owner, weights=t, minlength=n.size)
+
+
 def ragged(count: np.ndarray):
     """Owner and index within the owner of every element of ragged blocks of `count` each."""
     owner = np.repeat(np.arange(count.size), count)
@@ -139,9 +231,12 @@ def _interp_cum(p, rows: np.ndarray, frac: np.ndarray) -> np.ndarray:
 def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
                       interior: np.ndarray, q_all: np.ndarray, fk: FkFn,
                       path_tol_m: float, orient_tol_rad: float, rate_tol: float,
-                      min_s: float, e_resolution: float) -> Refit:
+                      min_s: float, e_resolution: float,
+                      motion: MoveLimits | None = None) -> Refit:
     """Refit of the chains of short moves of the kept rows idx (see the module notes);
-    p: reduce._Path of the unreduced rows; feed, ext: of the kept rows."""
+    p: reduce._Path of the unreduced rows; feed, ext: of the kept rows; with `motion` a
+    polyline's time is estimated with the joints' limits (`polyline_time`), else it is its
+    moves' lengths over the feed."""
     from .reduce import _axis_angle
     from .timing import slerp
 
@@ -179,6 +274,13 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
     hi = np.where(whole, lo + 1, hi)             # no equal steps over a whole chain
     trial = n0.copy()
     # of every stretch the accepted polyline that takes the least time: its record, its time
+    if motion is not None:
+        before, after = _beyond(p, q_all, idx, ext, A, B)
+        K0 = B - A
+        v_rows, _, v_start = _spans(A - 1, B + 1)         # kept positions A .. B
+        cost_old = polyline_time(q_all[idx[v_rows]], p.xyz[idx[v_rows]], v_start, K0,
+                                 feed[v_rows[_move_rows(v_start, K0)]], before, after, motion,
+                                 min_s)
     best_rec = np.full(A.size, -1)
     best_cost = cost_old * (1.0 - 1e-9)
     n_of = np.zeros(A.size, np.int64)
@@ -186,8 +288,14 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
     recs = []
 
     def take(act, n, res):
-        cost = np.bincount(res["mv_owner"], minlength=act.size,
-                           weights=np.maximum(min_s, res["chord"] / fmin[act][res["mv_owner"]]))
+        if motion is None:
+            cost = np.bincount(res["mv_owner"], minlength=act.size,
+                               weights=np.maximum(min_s, res["chord"] / fmin[act][res["mv_owner"]]))
+        else:
+            cost = polyline_time(res["vq"], res["vx"], res["v_start"], n,
+                                 fmin[act][res["mv_owner"]],
+                                 (before[0][act], before[1][act]), (after[0][act], after[1][act]),
+                                 motion, min_s)
         ok = ((res["path"] <= path_tol_m) & (res["ori"] <= orient_tol_rad)
               & (res["rate"] <= rate_tol) & res["src_ok"] & (cost < cost_old[act] * (1.0 - 1e-9)))
         better = ok & (cost < best_cost[act])
@@ -299,6 +407,27 @@ def _chord_fit(p, cs, ia, ib, path_tol_m, orient_tol_rad, rate_tol, e_resolution
     return np.where(held, count + 1, 0), s_out, out_xyz[pos]
 
 
+def _move_rows(v_start: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Index, into vertex rows laid out stretch by stretch (n + 1 each from v_start), of each
+    move's end vertex."""
+    owner, j, _ = ragged(n)
+    return v_start[owner] + j + 1
+
+
+def _beyond(p, q_all, idx, ext, A, B):
+    """(joints, position) of the kept target before each stretch's start (A) and after its
+    end (B) where the run goes on there, NaN where it starts or ends (the robot stands)."""
+    K = idx.size
+    has_b = ext[A] & (A >= 1)
+    nb = np.minimum(B + 1, K - 1)
+    has_a = (B + 1 < K) & ext[nb]
+    rb, ra = idx[np.maximum(A - 1, 0)], idx[nb]
+    nan6, nan3 = np.full(6, np.nan), np.full(3, np.nan)
+    before = (np.where(has_b[:, None], q_all[rb], nan6), np.where(has_b[:, None], p.xyz[rb], nan3))
+    after = (np.where(has_a[:, None], q_all[ra], nan6), np.where(has_a[:, None], p.xyz[ra], nan3))
+    return before, after
+
+
 def _spans(a: np.ndarray, b: np.ndarray):
     from .reduce import _spans as spans
     return spans(a, b)
@@ -371,6 +500,8 @@ def _polyline(p, q_all, fk, cs, ia, ib, n, g, xyz_want, slerp, axis_angle, e_res
     else:
         xyz, quat = np.zeros((0, 3)), np.zeros((0, 4))
     V[inner], Q[inner] = xyz, quat
+    QJ = np.empty((v_owner.size, 6))
+    QJ[first], QJ[last], QJ[inner] = q_all[ia], q_all[ib], q
     # a new target's distance to the original path (the three segments around its arc
     # position) and its tool axis against the original one interpolated there
     own_path = np.full(xyz.shape[0], np.inf)
@@ -414,7 +545,7 @@ def _polyline(p, q_all, fk, cs, ia, ib, n, g, xyz_want, slerp, axis_angle, e_res
     rate = np.maximum.reduceat(rel, s_start)
     src_ok = ~_group_max(src_bad.astype(float), owner, n.size).astype(bool)
     return dict(path=path, ori=ori, rate=rate, src_ok=src_ok, e_new=e_new, mv_start=mv_start,
-                mv_owner=m_owner, chord=chord, pts_owner=owner,
+                mv_owner=m_owner, chord=chord, pts_owner=owner, vx=V, vq=QJ, v_start=v_start,
                 pt_start=pt_start,
                 pts=dict(q=q, xyz=xyz, quat=quat, row0=r0, frac=frac, src=src))
 

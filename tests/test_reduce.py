@@ -476,3 +476,33 @@ def test_the_chord_fit_read_from_the_end_gives_its_vertices_in_path_order():
         assert np.linalg.norm(xyz - on, axis=1).max() <= 0.02e-3
         # and off it: the curve is fit through the middle of its band
         assert np.linalg.norm(xyz - on, axis=1).max() > 0.005e-3
+
+
+def test_the_refit_time_estimate_sees_the_joints_corner_as_the_timing_stage_does():
+    """The refit chooses between polylines by their estimated time (`polyline_time`): at a
+    vertex where the joints turn the blend's joint acceleration bounds the speed, which the
+    length over the feed does not show. On a gantry (joints = TCP x, y, z) an L of two 10 mm
+    moves at 100 mm/s: the estimate comes within 10 % of the timing stage's plan and below it,
+    and well above the 0.2 s at the feed."""
+    from planner.refit import MoveLimits, polyline_time
+    from planner.timing import TimingLimits, time_trajectory
+    pts = np.array([[0.0, 0, 0], [10e-3, 0, 0], [10e-3, 10e-3, 0]])
+    tr = _traj([pts], feed=0.1)
+    q = np.hstack((pts, np.zeros((3, 3))))
+    tr = Trajectory(**{**tr.__dict__, "q_rad": q})
+    vel, acc = np.full(6, 1.0), np.full(6, 1.0)
+    timed, rep = time_trajectory(tr, TimingLimits(vel_rad_s=vel, acc_rad_s2=acc,
+                                                  tcp_acc_m_s2=2.0))
+    lim = MoveLimits(vel, acc, 2.0, 1e-3)
+    nan = (np.full((1, 6), np.nan), np.full((1, 3), np.nan))      # stands at both ends
+    est = polyline_time(q, pts, np.array([0]), np.array([2]), np.full(2, 0.1), nan, nan, lim,
+                        0.02)[0]
+    assert est == pytest.approx(rep.cycle_s, rel=0.1) and est <= rep.cycle_s
+    assert est > 0.2 * 1.2
+    # straight on, the same two moves take the trapezoid's time at the joints' 1 m/s^2 (below
+    # the TCP's 2): 0.1 s up, 0.1 s down, the rest at 100 mm/s
+    line = np.array([[0.0, 0, 0], [10e-3, 0, 0], [20e-3, 0, 0]])
+    ql = np.hstack((line, np.zeros((3, 3))))
+    t_line = polyline_time(ql, line, np.array([0]), np.array([2]), np.full(2, 0.1), nan, nan,
+                           MoveLimits(vel, acc, 2.0, 1e-3), 0.02)[0]
+    assert t_line == pytest.approx(0.2 + (20e-3 - 2 * 0.1 ** 2 / 2) / 0.1)

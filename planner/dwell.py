@@ -104,6 +104,8 @@ def insert_waits(traj: Trajectory, timing: TimingReport,
     for name, value in (("extrude", False), ("run", -1), ("source_row", -1), ("e_per_m", 0.0),
                         ("feed_m_s", 0.0), ("v_m_s", 0.0), ("e_rate_mm_s", 0.0)):
         getattr(rows, name)[copy] = value
+    if rows.feed_end_m_s is not None:
+        rows.feed_end_m_s[copy] = 0.0
     d = np.where(copy, secs[idx], 0.0)
     out = replace(rows, t_s=rows.t_s + np.cumsum(d), dwell_s=d)
     total = float(d.sum())

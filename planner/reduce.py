@@ -343,7 +343,11 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions(),
         slow[0] = False
         capped = int(slow.sum())
         under = int((slow & (floor > np.maximum(length, _MIN_SEG_M) / min_s)).sum())
+        if motion is not None:
+            fields["feed_end_m_s"] = _dip_ends(fields, slow & (floor < cap), cap, length,
+                                               min_s, motion)
         fields["feed_m_s"] = np.where(slow, cap, fields["feed_m_s"])
+    fields.setdefault("feed_end_m_s", None)
     out = replace(traj, **fields)
     rep = ReduceReport(
         targets_before=M, targets_after=len(out), dropped_tolerance=n_tol,
@@ -353,6 +357,29 @@ def reduce_points(traj: Trajectory, opts: ReduceOptions = ReduceOptions(),
         refit_stretches=int(rf.a.size),
         refit_moves_before=int((rf.b - rf.a).sum()), refit_moves_after=int(rf.n.sum()))
     return out, rep
+
+
+DIP_ACC_SHARE = 1.0    # share of the acceleration a slowed move dips and recovers with
+
+
+def _dip_ends(fields: dict, slowed: np.ndarray, cap: np.ndarray, length: np.ndarray,
+              min_s: float, motion: MoveLimits) -> np.ndarray:
+    """Speed each slowed move may enter and leave at (0: its cap throughout). A move slowed to
+    last min_s need not crawl along its whole length: at its mean speed cap, dipping in its
+    middle and back with constant acceleration a (planner/timing.py's V bound), it enters at
+    cap + a min_s / 4 and still takes min_s, and the moves around it brake less. a: a share of
+    the TCP's acceleration and of what the joints allow along the move; the ends never above
+    the G-code's feed, the dip never below half the cap."""
+    q = fields["q_rad"]
+    dq = np.zeros_like(q)
+    dq[1:] = np.abs(np.diff(q, axis=0)) / np.maximum(length[1:], 1e-12)[:, None]
+    with np.errstate(divide="ignore"):
+        joint_acc = np.where(dq > 0, motion.acc_rad_s2 / np.where(dq > 0, dq, 1.0),
+                             np.inf).min(axis=1)
+    a = DIP_ACC_SHARE * np.minimum(motion.tcp_acc_m_s2, joint_acc)
+    ends = np.minimum(fields["feed_m_s"], cap + np.minimum(0.25 * a * min_s, 0.5 * cap))
+    ok = slowed & (length > _MIN_SEG_M) & (ends > cap)
+    return np.where(ok, ends, 0.0)
 
 
 def _with_refit(traj: Trajectory, fields: dict, rf: Refit) -> dict:

@@ -254,6 +254,8 @@ def add_standstill_actions(traj: Trajectory, tp: Toolpath,
                                       amount[at] / dur[at])
     if traj.dwell_s is not None:        # a G4's wait stays on its own standstill row
         fields["dwell_s"] = np.insert(np.asarray(traj.dwell_s, float), pos, 0.0)
+    if traj.feed_end_m_s is not None:
+        fields["feed_end_m_s"] = np.insert(np.asarray(traj.feed_end_m_s, float), pos, 0.0)
     out = replace(traj, **fields)
     back = amount[at] < 0
     rep = ActionReport(retracts=int(back.sum()), primes=int((~back & (amount[at] > 0)).sum()),

@@ -318,9 +318,12 @@ class _Knots:
     feed: np.ndarray       # (K,) feed of the arriving segment (m/s)
     ext: np.ndarray        # (K,) bool: the arriving segment extrudes (False: first or chained travel)
     cz: np.ndarray         # (K,) 1 - cos(turn of the TCP path) at a blended knot, else 0
+    feed_end: np.ndarray   # (K,) speed the arriving segment may have at its ends (>= feed: a
+    #                        slowed move whose feed is its mean speed, see _feed2_grid)
 
 
-_KNOT_FIELDS = ("rows", "run", "first", "last", "s", "seg_len", "d", "w", "c", "feed", "ext", "cz")
+_KNOT_FIELDS = ("rows", "run", "first", "last", "s", "seg_len", "d", "w", "c", "feed", "ext", "cz",
+                "feed_end")
 
 
 def _find_runs(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
@@ -416,7 +419,11 @@ def _knots(traj: Trajectory, firsts: np.ndarray, lasts: np.ndarray, lim: TimingL
         ok = (la > _MIN_SEG_M) & (lb > _MIN_SEG_M)
         cos = np.einsum("ij,ij->i", a, b) / np.where(ok, la * lb, 1.0)
         cz[blended] = np.where(ok, 1.0 - np.clip(cos, -1.0, 1.0), 0.0)
-    return _Knots(rows, run, first, last, s, seg, d, w, c, feed, ext, cz)
+    feed_end = feed
+    if traj.feed_end_m_s is not None and lim.feed_override_m_s is None:
+        fe = np.asarray(traj.feed_end_m_s, float)[rows] * lim.speed_scale
+        feed_end = np.where(ext & (fe > feed) & (fe < 2.0 * feed), fe, feed)
+    return _Knots(rows, run, first, last, s, seg, d, w, c, feed, ext, cz, feed_end)
 
 
 @dataclass
@@ -780,26 +787,55 @@ def _zone_factor(k: _Knots, gr: _Grid) -> np.ndarray:
     return np.maximum(vz, 1e-3)
 
 
+def _feed2_grid(k: _Knots, gr: _Grid) -> np.ndarray:
+    """Squared feed bound at every grid point: the segment's feed, or on a segment with a
+    higher end speed v_e (feed_end) a V in v^2 from v_e at both ends to v_m = 2 feed - v_e in
+    its middle: constant deceleration, then acceleration, over halves that take L / 2 over the
+    mean of v_e and v_m each, so the whole move at the bound takes L / feed, the time the
+    reduction gave it, while its neighbours slow down only to v_e."""
+    seg = gr.seg
+    f2 = k.feed[seg] ** 2
+    fe = k.feed_end[seg]
+    v = np.flatnonzero(fe > k.feed[seg])
+    if v.size:
+        sv = seg[v]
+        s0, s1 = k.s[sv - 1], k.s[sv]
+        half = 0.5 * np.maximum(s1 - s0, 1e-12)
+        u = np.clip(np.abs(gr.s[v] - 0.5 * (s0 + s1)) / half, 0.0, 1.0)
+        vm = 2.0 * k.feed[sv] - fe[v]
+        f2[v] = vm * vm + (fe[v] * fe[v] - vm * vm) * u
+        # x is linear between grid points: across an interval that holds the middle without
+        # a grid point there it would cut above the V (the move faster than its time); both
+        # ends of that interval take the V's bottom instead
+        mid = 0.5 * (s0 + s1)
+        nxt = np.minimum(v + 1, seg.size - 1)
+        eps = 1e-9 * half
+        straddle = (gr.s[v] < mid - eps) & (gr.s[nxt] > mid + eps) & gr.has_iv[v]
+        f2[v[straddle]] = (vm * vm)[straddle]
+        f2[nxt[straddle]] = np.minimum(f2[nxt[straddle]], (vm * vm)[straddle])
+    return f2
+
+
 def _velocity_caps(k: _Knots, gr: _Grid, vel: np.ndarray, feed_end: float,
                    vz: np.ndarray | None = None) -> np.ndarray:
     """x bounds at grid points: feed (on the TCP's speed s-dot vz where vz is given),
     joint velocity (model slope and data slope), run-end speed."""
     G = gr.s.size
-    feed2 = k.feed[gr.seg] ** 2
+    feed2 = _feed2_grid(k, gr)
     dq_seg = np.abs(k.d[gr.seg])
     # the knot between two segments takes the lower feed and both data slopes
     inner = np.flatnonzero(~k.first & ~k.last)
     kg = gr.knot_g[inner]
-    feed2[kg] = np.minimum(feed2[kg], k.feed[inner + 1] ** 2)
+    feed2[kg] = np.minimum(feed2[kg], k.feed_end[inner + 1] ** 2)
     # a corner blend is shared by both segments: where their feeds differ (an extrusion run
     # flown into a chained travel, a feed change) the whole blend keeps the lower one, or the
     # extruding segment would speed up before its end point
     seg = gr.seg
     from_prev = (gr.part == 0) & ~k.first[np.maximum(seg - 1, 0)] & (seg > 0)
-    feed2[from_prev] = np.minimum(feed2[from_prev], k.feed[seg[from_prev] - 1] ** 2)
+    feed2[from_prev] = np.minimum(feed2[from_prev], k.feed_end[seg[from_prev] - 1] ** 2)
     to_next = (gr.part == 2) & ~k.last[seg]
     nk = np.minimum(seg[to_next] + 1, k.feed.size - 1)
-    feed2[to_next] = np.minimum(feed2[to_next], k.feed[nk] ** 2)
+    feed2[to_next] = np.minimum(feed2[to_next], k.feed_end[nk] ** 2)
     if vz is not None:
         feed2 = feed2 / vz ** 2
     dq_seg[kg] = np.maximum(dq_seg[kg], np.abs(k.d[inner + 1]))
@@ -1962,7 +1998,9 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
     src[knot_pos] = k.rows
     out = {}
     for name in ("xyz_m", "quat_wxyz", "normal", "tilt_deg", "q_rad", "extrude", "layer", "run",
-                 "feed_m_s", "e_per_m", "source_row", "branch", "unreachable"):
+                 "feed_m_s", "e_per_m", "source_row", "branch", "unreachable", "feed_end_m_s"):
+        if getattr(traj, name) is None:     # feed_end_m_s is optional; travel rows get 0
+            continue
         arr = np.asarray(getattr(traj, name))
         o = np.zeros((N,) + arr.shape[1:], dtype=arr.dtype)
         o[knot_pos] = arr[k.rows]
@@ -2016,6 +2054,8 @@ def time_trajectory(traj: Trajectory, limits: TimingLimits, travel: TravelSpec |
                       run=np.full(m, -1), feed_m_s=leg["v"], e_per_m=np.zeros(m),
                       source_row=np.full(m, -1), branch=np.full(m, out["branch"][i]),
                       unreachable=np.zeros(m), t_s=t0 + leg["t"], v_m_s=leg["v"], e_rate_mm_s=leg["e"])
+            if "feed_end_m_s" in out:
+                ex["feed_end_m_s"] = np.zeros(m)
             extra[i] = {key: np.asarray(val).astype(out[key].dtype if key in out else float)
                         for key, val in ex.items()}
         cols = dict(out, t_s=t_out, v_m_s=v_out, e_rate_mm_s=e_out)

@@ -49,6 +49,10 @@ class Trajectory:
     v_m_s: np.ndarray | None = None        # (M,) TCP speed at the target
     e_rate_mm_s: np.ndarray | None = None  # (M,) filament feed rate on the arriving segment
     dwell_s: np.ndarray | None = None      # (M,) G4 wait ending at this standstill row (copy of the row before)
+    # (M,) speed the move arriving here may enter and leave at, above its feed (a short move the
+    # reduction slowed to last the minimum: its feed is then its mean speed, and it dips below
+    # it in its middle as the TCP's acceleration allows); None or <= feed: the feed throughout
+    feed_end_m_s: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.xyz_m.shape[0])

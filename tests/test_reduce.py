@@ -506,3 +506,33 @@ def test_the_refit_time_estimate_sees_the_joints_corner_as_the_timing_stage_does
     t_line = polyline_time(ql, line, np.array([0]), np.array([2]), np.full(2, 0.1), nan, nan,
                            MoveLimits(vel, acc, 2.0, 1e-3), 0.02)[0]
     assert t_line == pytest.approx(0.2 + (20e-3 - 2 * 0.1 ** 2 / 2) / 0.1)
+
+
+def test_a_slowed_move_dips_in_its_middle_and_its_neighbours_keep_their_speed():
+    """A 0.4 mm move between two 10 mm lines at 50 mm/s that cannot merge (its filament per mm
+    differs) is slowed to last 20 ms: its mean speed 20 mm/s. Entering and leaving it at
+    20 + a 20 ms / 4 = 30 mm/s (a = 2 m/s^2) and dipping to 10 mm/s in its middle it still
+    takes 20 ms in the timed plan, the lines brake to 30 mm/s instead of 20 and the run takes
+    less time than with the cap on the whole move."""
+    from planner.refit import MoveLimits
+    from planner.timing import TimingLimits, time_trajectory
+    x = np.array([0.0, 10.0, 10.4, 20.4]) * 1e-3
+    pts = np.stack([x, np.zeros(4), np.zeros(4)], 1)
+    tr = _traj([pts], feed=0.05, e_rates=[np.array([33.0, 33.0, 40.0, 33.0])])
+    tr = Trajectory(**{**tr.__dict__, "q_rad": np.hstack((pts, np.zeros((4, 3))))})
+    vel, acc = np.full(6, 1.0), np.full(6, 10.0)
+    out, rep = reduce_points(tr, fk=_gantry_fk, motion=MoveLimits(vel, acc, 2.0, 1e-3))
+    assert len(out) == 4 and rep.short_moves_slowed == 1
+    assert out.feed_m_s[2] == pytest.approx(0.02)
+    assert out.feed_end_m_s[2] == pytest.approx(0.03)
+    assert out.feed_end_m_s[[1, 3]].max() == 0.0
+    lim = TimingLimits(vel_rad_s=vel, acc_rad_s2=acc, tcp_acc_m_s2=2.0)
+    dip, r_dip = time_trajectory(out, lim)
+    flat, r_flat = time_trajectory(replace(out, feed_end_m_s=None), lim)
+    assert dip.t_s[2] - dip.t_s[1] >= 0.02 * (1 - 1e-6)
+    assert flat.t_s[2] - flat.t_s[1] >= 0.02 * (1 - 1e-6)
+    assert dip.v_m_s[1] == pytest.approx(0.03, rel=1e-3)
+    assert flat.v_m_s[1] == pytest.approx(0.02, rel=1e-3)
+    # braking from 50 to 30 mm/s and back instead of to 20: (30^2 - 20^2) / 50 / a less path
+    # under the feed on each side, about 4 ms saved
+    assert r_flat.cycle_s - r_dip.cycle_s > 0.003

@@ -16,6 +16,17 @@ every point's, and every original segment it spans within `rate_tol` of its fila
 tolerance). The chain's last vertex is its end (a kept target) as it stands. Greedy, one pass
 per chain: linear in the points for the bounded number of points a move spans.
 
+`fit_chains_dp` searches instead of choosing greedily: vertices at places every 1/10 of the
+length a move needs along the path, each on the path or `reach` to either side of it across the
+curve, and the polyline of least cost (each move counted at least that length) over lines that
+hold the points from one place to a later one, a shortest path in path order. The greedy
+takes each move as far as it goes and then meets the chain's end, or a tight spot, with short
+ones; the search spreads the length (on a clean 3.2 mm curve at 50 mm/s: 17 moves of 0.9 mm
+against the greedy's 18 of 0.83 mm, 1.0 mm the most any polyline within 0.02 mm allows).
+Lines are tried from a place only between 0.6 and 4 needed lengths on (nearer where none
+holds), until 4 places in a row hold none; a place reached already for no more than a move
+adds is not tried again (exact). Linear in the path's length for a bounded move length.
+
 The result per chain: the arc positions of the new inner vertices along the original path and
 their positions; the caller gives them joints (their poses' inverse kinematics near the joints
 interpolated at that arc position) and checks the polyline again from the poses the joints give.
@@ -151,12 +162,28 @@ def _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end, mo
             if n > reach:
                 shift *= reach / n
             wp = b + shift
+    if not _holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, wp, qb, s_end, tol,
+                  ori_tol, rate_tol, short_m, e_res):
+        return False
+    out_w[:] = wp
+    out_q[:] = qb
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, wp, qb, s_end, tol,
+           ori_tol, rate_tol, short_m, e_res):
+    """Whether the line from vertex w (orientation qw, arc sw, on or after segment k0) to wp
+    (orientation qb, standing for the place at fraction f of segment r, arc s_end) holds every
+    original point between within tol and the tool axis within ori_tol, and every original
+    segment it spans within rate_tol of its filament per m."""
     dv = wp - w
     dd = (dv * dv).sum()
     chord = np.sqrt(dd)
     if chord < 1e-12:
         return False
     tol2 = tol * tol
+    # the cheap tests first (distance, filament), the tool axis (trigonometry) last
     for k in range(k0, r):
         if cs[k] <= sw or cs[k] >= s_end:
             continue
@@ -165,8 +192,6 @@ def _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end, mo
         t = min(1.0, max(0.0, t))
         q0, q1, q2 = p0 - t * dv[0], p1 - t * dv[1], p2 - t * dv[2]
         if q0 * q0 + q1 * q1 + q2 * q2 > tol2:
-            return False
-        if _axis_off(quat[k], qw, qb, t) > ori_tol:
             return False
     # filament per m of the line (what the original path lays between its ends) against every
     # original segment it spans
@@ -179,8 +204,14 @@ def _line_holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, end, mo
         excess = abs(e_per_m[k] - e_new) * seg[k] - e_res
         if excess > rate_tol * abs(e_new) * seg[k]:
             return False
-    out_w[:] = wp
-    out_q[:] = qb
+    for k in range(k0, r):
+        if cs[k] <= sw or cs[k] >= s_end:
+            continue
+        p0, p1, p2 = xyz[k, 0] - w[0], xyz[k, 1] - w[1], xyz[k, 2] - w[2]
+        t = (p0 * dv[0] + p1 * dv[1] + p2 * dv[2]) / dd
+        t = min(1.0, max(0.0, t))
+        if _axis_off(quat[k], qw, qb, t) > ori_tol:
+            return False
     return True
 
 
@@ -285,3 +316,174 @@ def fit_chains(xyz, quat, cs, seg, cum_e, e_per_m, ia, ib, off, tol, ori_tol, ra
                 ok_chain = False
                 break
         out_count[c] = cnt if ok_chain else -1
+
+
+_DP_PLACES = 10         # places a vertex may take along the path per needed move length
+_DP_OFFSETS = np.array([-1.0, 0.0, 1.0])   # ... and across the path, x reach
+_DP_SHORTEST = 0.6      # moves shorter than this share of the needed length only to the end
+_DP_LONGEST = 4.0       # ... nor longer than this many (a chain's straight neighbours: 3)
+_DP_STOP = 4            # places that hold no line, one after the other, end a vertex's search
+
+
+@njit(cache=True, error_model="numpy")
+def _inward(xyz, a, z, r):
+    """Unit direction across the path at segment r (r - 1 -> r) towards the inside of its
+    curve: from the middle of the segment to the middle of its neighbours' outer points; on a
+    straight stretch the horizontal normal."""
+    t = xyz[r] - xyz[r - 1]
+    nt = np.sqrt((t * t).sum())
+    if nt < 1e-12:
+        return np.zeros(3)
+    t = t / nt
+    rm, rp = max(r - 2, a), min(r + 1, z)
+    u = 0.5 * (xyz[rp] + xyz[rm]) - 0.5 * (xyz[r] + xyz[r - 1])
+    u = u - (u * t).sum() * t
+    nu = np.sqrt((u * u).sum())
+    if nu < 1e-12:
+        u = np.array([-t[1], t[0], 0.0])
+        nu = np.sqrt((u * u).sum())
+        if nu < 1e-12:
+            return np.zeros(3)
+    return u / nu
+
+
+@njit(cache=True, error_model="numpy")
+def _dp_edges(xyz, quat, cs, seg, cum_e, e_per_m, i, pj, O, need, tol, ori_tol, rate_tol,
+              short_m, e_res, pos, arc, qn, k0n, rn, fn, ok, cost, pred):
+    """Lines from node i to the nodes of place pj: each that holds (`_holds`) and lowers a
+    node's cost sets it. Whether any place node is reached at no more than i's cost + need
+    (2: a line held, 1: none was tried, the nodes reached for no more already, 0: none held)."""
+    got = 1
+    for o in range(O):
+        j = 1 + pj * O + o
+        if not ok[j]:
+            continue
+        # every move costs at least need: a node already reached for no more than that over
+        # i's cost gains nothing from i (exact, and it saves most of the checks)
+        if cost[j] <= cost[i] + need:
+            continue
+        if got == 1:
+            got = 0
+        if _holds(xyz, quat, cs, seg, cum_e, e_per_m, k0n[i], pos[i], qn[i], arc[i], rn[j],
+                  fn[j], pos[j], qn[j], arc[j], tol, ori_tol, rate_tol, short_m, e_res):
+            got = 2
+            d = pos[j] - pos[i]
+            c = cost[i] + max(need, np.sqrt((d * d).sum()))
+            if c < cost[j] - 1e-15:
+                cost[j] = c
+                pred[j] = i
+    return got
+
+
+@njit(cache=True, error_model="numpy")
+def _dp_chain(xyz, quat, cs, seg, cum_e, e_per_m, a, z, need, tol, ori_tol, rate_tol, short_m,
+              e_res, reach, out_s, out_xyz, base, cap):
+    """The polyline of least length-cost (each move counted at least `need`, the length the
+    shortest move needs at the feed) from row a to row z whose lines hold the points
+    (`_holds`), over vertices at _DP_PLACES places along each original segment and
+    _DP_OFFSETS across it: a shortest path over those places in path order, each place's
+    best predecessor kept (every line is checked from the exact vertex it starts at). Returns
+    the inner vertices' count (-1: no polyline), their arc positions / positions from base."""
+    O = _DP_OFFSETS.size
+    total = cs[z] - cs[a]
+    h = need / _DP_PLACES
+    P = max(1, int(np.ceil(total / h - 1e-9)))
+    N = 1 + P * O
+    pos = np.empty((N, 3))
+    arc = np.empty(N)
+    qn = np.empty((N, 4))
+    k0n = np.empty(N, np.int64)
+    rn = np.empty(N, np.int64)
+    fn = np.empty(N)
+    ok = np.zeros(N, np.bool_)
+    pos[0] = xyz[a]
+    arc[0] = cs[a]
+    qn[0] = quat[a]
+    k0n[0] = a + 1
+    ok[0] = True
+    r = a + 1
+    for p in range(P):
+        if p == P - 1:
+            r, f, s = z, 1.0, cs[z]
+        else:
+            s = cs[a] + (p + 1) * h
+            while r < z and cs[r] < s:
+                r += 1
+            f = min(1.0, max(0.0, (s - cs[r - 1]) / max(seg[r], 1e-30)))
+        b = xyz[r - 1] + f * (xyz[r] - xyz[r - 1])
+        q = _slerp1(quat[r - 1], quat[r], f)
+        n = _inward(xyz, a, z, r)
+        for o in range(O):
+            i = 1 + p * O + o
+            off = _DP_OFFSETS[o]
+            ok[i] = (p < P - 1 or off == 0.0) and (off == 0.0 or (n * n).sum() > 0.0)
+            pos[i] = b + off * reach * n
+            arc[i] = s
+            qn[i] = q
+            k0n[i] = r if f < 1.0 else r + 1
+            rn[i] = r
+            fn[i] = f
+    cost = np.full(N, np.inf)
+    pred = np.full(N, -1, np.int64)
+    cost[0] = 0.0
+    lo = _DP_SHORTEST * need
+    for i in range(N):
+        if not ok[i] or cost[i] == np.inf:
+            continue
+        p_i = -1 if i == 0 else (i - 1) // O
+        # the places at least lo on (the chain's end at any distance), until _DP_STOP in a
+        # row hold no line; where none held, the nearer ones (a corner, a bend too tight)
+        fails = 0
+        reached = False
+        for pj in range(p_i + 1, P):
+            d = arc[1 + pj * O] - arc[i]
+            if d < lo and pj != P - 1:
+                continue
+            if d > _DP_LONGEST * need:
+                break
+            got = _dp_edges(xyz, quat, cs, seg, cum_e, e_per_m, i, pj, O, need, tol, ori_tol,
+                            rate_tol, short_m, e_res, pos, arc, qn, k0n, rn, fn, ok, cost, pred)
+            if got == 2:
+                reached = True
+                fails = 0
+            elif got == 0:
+                fails += 1
+                if fails >= _DP_STOP:
+                    break
+            else:
+                reached = True
+        if not reached:
+            for pj in range(p_i + 1, P):
+                if arc[1 + pj * O] - arc[i] >= lo:
+                    break
+                _dp_edges(xyz, quat, cs, seg, cum_e, e_per_m, i, pj, O, need, tol, ori_tol,
+                          rate_tol, short_m, e_res, pos, arc, qn, k0n, rn, fn, ok, cost, pred)
+    end = 1 + (P - 1) * O + np.argmin(np.abs(_DP_OFFSETS))
+    if cost[end] == np.inf:
+        return -1
+    cnt = 0
+    j = pred[end]
+    while j > 0:
+        cnt += 1
+        j = pred[j]
+    if cnt > cap:
+        return -1
+    j = pred[end]
+    k = cnt - 1
+    while j > 0:
+        out_s[base + k] = arc[j]
+        out_xyz[base + k] = pos[j]
+        k -= 1
+        j = pred[j]
+    return cnt
+
+
+@njit(cache=True, error_model="numpy")
+def fit_chains_dp(xyz, quat, cs, seg, cum_e, e_per_m, ia, ib, off, cap, need, tol, ori_tol,
+                  rate_tol, short_m, e_res, reach, out_s, out_xyz, out_count):
+    """`_dp_chain` on every chain (rows ia[c] .. ib[c], need[c]); inner vertices from off[c]
+    (at most cap[c]), their number to out_count[c] (-1: none)."""
+    for c in range(ia.size):
+        out_count[c] = _dp_chain(xyz, quat, cs, seg, cum_e, e_per_m, ia[c], ib[c], need[c], tol,
+                                 ori_tol, rate_tol, short_m, e_res, reach, out_s, out_xyz,
+                                 off[c], cap[c])

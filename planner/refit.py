@@ -283,6 +283,14 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
                                  min_s)
     best_rec = np.full(A.size, -1)
     best_cost = cost_old * (1.0 - 1e-9)
+    # time the minimum adds to each stretch's best polyline so far (its moves' min_s over
+    # their length at the feed): where a fit leaves none, the search over places is not run
+    kept_len = np.zeros(idx.size)
+    kept_len[1:] = np.linalg.norm(p.xyz[idx[1:]] - p.xyz[idx[:-1]], axis=1)
+    lost = np.where(ext, np.maximum(0.0, min_s - kept_len / np.maximum(feed, 1e-12)), 0.0)
+    lost[0] = 0.0
+    cum_lost = np.cumsum(lost)
+    best_lost = cum_lost[B] - cum_lost[A]
     n_of = np.zeros(A.size, np.int64)
     dev_path, dev_ori = np.zeros(A.size), np.zeros(A.size)
     recs = []
@@ -302,18 +310,28 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
         if better.any():
             b = act[better]
             best_rec[b], best_cost[b], n_of[b] = len(recs), cost[better], n[better]
+            lost_new = np.bincount(res["mv_owner"], minlength=act.size, weights=np.maximum(
+                0.0, min_s - res["chord"] / fmin[act][res["mv_owner"]]))
+            best_lost[b] = lost_new[better]
             dev_path[b], dev_ori[b] = res["path"][better], res["ori"][better]
             recs.append((act, n, res))
         return ok
 
     # the chord fit with vertices off the path (planner/chord_fit.py), then equal steps
     fit = pending & (n_cur >= 2)
-    for first_mode, backwards in ((0, False), (2, False), (0, True), (2, True)):
+    # -1: the shortest-path fit over vertex places (chord_fit.fit_chains_dp), on whole chains
+    # only (a piece's best polyline is one the whole chain's search may take too) that turn
+    # nowhere sharply (no line spans a corner: an infill U-turn gains nothing from it)
+    K = idx.size
+    chain = np.isin(A * K + B, Aw * K + Bw) & ~_sharp(p, ia, ib)
+    for first_mode, backwards in ((0, False), (2, False), (0, True), (2, True), (-1, False)):
         if not fit.any():
             break
-        act = np.flatnonzero(fit)
+        act = (np.flatnonzero(fit & chain & (best_lost > _DP_WORTH * min_s)) if first_mode < 0
+               else np.flatnonzero(fit))
         n, g, xyz = _chord_fit(p, cs, ia[act], ib[act], path_tol_m, orient_tol_rad, rate_tol,
-                               e_resolution, first_mode, backwards)
+                               e_resolution, first_mode, backwards,
+                               fmin[act] * min_s if first_mode < 0 else None)
         held = n > 0
         if held.any():
             act, n = act[held], n[held]
@@ -373,11 +391,11 @@ def refit_short_moves(p, idx: np.ndarray, feed: np.ndarray, ext: np.ndarray,
 
 
 def _chord_fit(p, cs, ia, ib, path_tol_m, orient_tol_rad, rate_tol, e_resolution,
-               first_mode: int, backwards: bool = False):
+               first_mode: int, backwards: bool = False, need_m: np.ndarray | None = None):
     """The off-path chord fit of every stretch (planner/chord_fit.py), from its start or
     (`backwards`) from its end: moves per stretch (0 where no fit held) and the arc positions
     and positions of the inner vertices of those that held, stretch by stretch, in path order."""
-    from .chord_fit import _SUBSTEPS, fit_chains
+    from .chord_fit import _SUBSTEPS, fit_chains, fit_chains_dp
     M = p.xyz.shape[0]
     xyz, quat, seg, e_per_m = p.xyz, p.quat, p.seg, p.e_per_m
     a, b, arc = ia, ib, cs
@@ -395,9 +413,16 @@ def _chord_fit(p, cs, ia, ib, path_tol_m, orient_tol_rad, rate_tol, e_resolution
     out_s = np.zeros(int(cap.sum()))
     out_xyz = np.zeros((out_s.size, 3))
     count = np.zeros(a.size, np.int64)
-    fit_chains(xyz, quat, arc, seg, cum_e, e_per_m, a.astype(np.int64), b.astype(np.int64),
-               off.astype(np.int64), path_tol_m, orient_tol_rad, rate_tol, p.short_m,
-               e_resolution, _CENTRE_REACH * path_tol_m, first_mode, out_s, out_xyz, count)
+    if need_m is not None:
+        fit_chains_dp(xyz, quat, arc, seg, cum_e, e_per_m, a.astype(np.int64),
+                      b.astype(np.int64), off.astype(np.int64), cap.astype(np.int64),
+                      np.asarray(need_m, float), path_tol_m, orient_tol_rad, rate_tol,
+                      p.short_m, e_resolution, _CENTRE_REACH * path_tol_m, out_s, out_xyz,
+                      count)
+    else:
+        fit_chains(xyz, quat, arc, seg, cum_e, e_per_m, a.astype(np.int64), b.astype(np.int64),
+                   off.astype(np.int64), path_tol_m, orient_tol_rad, rate_tol, p.short_m,
+                   e_resolution, _CENTRE_REACH * path_tol_m, first_mode, out_s, out_xyz, count)
     held = count >= 0
     owner, j, _ = ragged(np.where(held, count, 0))
     if backwards:                             # each stretch's vertices in path order
@@ -405,6 +430,25 @@ def _chord_fit(p, cs, ia, ib, path_tol_m, orient_tol_rad, rate_tol, e_resolution
     pos = off[owner] + j
     s_out = cs[-1] - out_s[pos] if backwards else out_s[pos]
     return np.where(held, count + 1, 0), s_out, out_xyz[pos]
+
+
+_SHARP_COS = np.cos(np.radians(30.0))   # a turn sharper than this between two segments
+_DP_WORTH = 0.25      # the search over places runs where the minimum still costs this many
+
+
+def _sharp(p, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
+    """Whether the original path of each stretch (rows ia -> ib) turns by more than 30 deg
+    at some point inside it (segments shorter than the path tolerance aside)."""
+    d = np.diff(p.xyz, axis=0)
+    n = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(n, 1e-15)[:, None]
+    turn = np.zeros(p.xyz.shape[0], bool)       # at row i, between segments i and i + 1
+    turn[1:-1] = ((np.einsum("ij,ij->i", u[:-1], u[1:]) < _SHARP_COS)
+                  & (n[:-1] >= p.short_m) & (n[1:] >= p.short_m))
+    rows, owner, _ = _spans(ia, ib)
+    out = np.zeros(ia.size, bool)
+    out[owner[turn[rows]]] = True
+    return out
 
 
 def _move_rows(v_start: np.ndarray, n: np.ndarray) -> np.ndarray:

@@ -536,3 +536,37 @@ def test_a_slowed_move_dips_in_its_middle_and_its_neighbours_keep_their_speed():
     # braking from 50 to 30 mm/s and back instead of to 20: (30^2 - 20^2) / 50 / a less path
     # under the feed on each side, about 4 ms saved
     assert r_flat.cycle_s - r_dip.cycle_s > 0.003
+
+
+def test_the_search_over_vertex_places_fits_a_noisy_curve_with_fewer_short_moves():
+    """A curve like the Cura print's: radius 3.2 mm, 0.55 mm chords, points wandering 4 um off
+    it; at 50 mm/s a 20 ms move needs 1.0 mm, more than any polyline within 0.02 mm allows
+    there (1.0 mm with vertices 0.019 mm outside), so the fewest moves win. The shortest-path
+    fit over vertex places (`fit_chains_dp`) takes fewer moves than the greedy fit from the
+    start (17 against 18: the greedy's 0.83 mm chords against 0.9 mm) and loses less time to
+    the minimum, every original point within the tolerance of its polyline and every vertex
+    within it of the original path."""
+    from planner.reduce import _Path
+    from planner.refit import _chord_fit
+    R, step, tol, need = 3.2e-3, 0.55e-3, 0.02e-3, 1.0e-3
+    ang = np.arange(0, 1.5 * np.pi, step / R)
+    rng = np.random.default_rng(7)
+    rad = R + rng.uniform(-4e-6, 4e-6, ang.size)
+    arc = np.stack([rad * np.cos(ang), rad * np.sin(ang), np.zeros_like(ang)], 1)
+    p = _Path(_traj([arc], feed=0.05), short_m=tol)
+    cs = np.cumsum(p.seg)
+    ia, ib = np.array([0]), np.array([len(arc) - 1])
+
+    def lost(n, xyz):
+        v = np.vstack((arc[0], xyz, arc[-1]))
+        chord = np.linalg.norm(np.diff(v, axis=0), axis=1)
+        assert chord.size == n[0]
+        assert _dist_to_polyline(arc, v).max() <= tol * (1 + 1e-9)
+        assert _dist_to_polyline(v, arc).max() <= tol * (1 + 1e-9)
+        return np.maximum(0.0, 0.02 - chord / 0.05).sum()
+    n_g, _, x_g = _chord_fit(p, cs, ia, ib, tol, np.radians(0.2), 0.01, 1e-5, 0)
+    n_d, g_d, x_d = _chord_fit(p, cs, ia, ib, tol, np.radians(0.2), 0.01, 1e-5, -1,
+                               need_m=np.array([need]))
+    assert n_d[0] > 0 and np.all(np.diff(g_d) > 0)
+    assert n_d[0] < n_g[0]
+    assert lost(n_d, x_d) < 0.8 * lost(n_g, x_g)

@@ -16,8 +16,8 @@ every point's, and every original segment it spans within `rate_tol` of its fila
 tolerance). The chain's last vertex is its end (a kept target) as it stands. Greedy, one pass
 per chain: linear in the points for the bounded number of points a move spans.
 
-`fit_chains_dp` searches instead of choosing greedily: vertices at places every 1/10 of the
-length a move needs along the path, each on the path or `reach` to either side of it across the
+`fit_chains_dp` searches instead of choosing greedily: vertices at the original points and at
+places every 1/10 of the length a move needs along the path between, each on the path or `reach` to either side of it across the
 curve, and the polyline of least cost (each move counted at least that length) over lines that
 hold the points from one place to a later one, a shortest path in path order. The greedy
 takes each move as far as it goes and then meets the chain's end, or a tight spot, with short
@@ -385,9 +385,28 @@ def _dp_chain(xyz, quat, cs, seg, cum_e, e_per_m, a, z, need, tol, ori_tol, rate
     best predecessor kept (every line is checked from the exact vertex it starts at). Returns
     the inner vertices' count (-1: no polyline), their arc positions / positions from base."""
     O = _DP_OFFSETS.size
+    # places: every original point (a filament rate may change there, and a line cannot
+    # span the change) and every need / _DP_PLACES of arc between, in path order
     total = cs[z] - cs[a]
     h = need / _DP_PLACES
-    P = max(1, int(np.ceil(total / h - 1e-9)))
+    n_u = max(0, int(np.ceil(total / h - 1e-9)) - 1)
+    pr = np.empty(n_u + z - a, np.int64)
+    pf = np.empty(pr.size)
+    ps = np.empty(pr.size)
+    P = 0
+    u = 1
+    for r in range(a + 1, z + 1):
+        while u <= n_u and cs[a] + u * h < cs[r] - 1e-6 * h:
+            su = cs[a] + u * h
+            if su > cs[r - 1] + 1e-6 * h:
+                pr[P], ps[P] = r, su
+                pf[P] = min(1.0, max(0.0, (su - cs[r - 1]) / max(seg[r], 1e-30)))
+                P += 1
+            u += 1
+        if u <= n_u and cs[a] + u * h < cs[r] + 1e-6 * h:
+            u += 1                    # a uniform place on the point itself
+        pr[P], pf[P], ps[P] = r, 1.0, cs[r]
+        P += 1
     N = 1 + P * O
     pos = np.empty((N, 3))
     arc = np.empty(N)
@@ -401,15 +420,8 @@ def _dp_chain(xyz, quat, cs, seg, cum_e, e_per_m, a, z, need, tol, ori_tol, rate
     qn[0] = quat[a]
     k0n[0] = a + 1
     ok[0] = True
-    r = a + 1
     for p in range(P):
-        if p == P - 1:
-            r, f, s = z, 1.0, cs[z]
-        else:
-            s = cs[a] + (p + 1) * h
-            while r < z and cs[r] < s:
-                r += 1
-            f = min(1.0, max(0.0, (s - cs[r - 1]) / max(seg[r], 1e-30)))
+        r, f, s = pr[p], pf[p], ps[p]
         b = xyz[r - 1] + f * (xyz[r] - xyz[r - 1])
         q = _slerp1(quat[r - 1], quat[r], f)
         n = _inward(xyz, a, z, r)

@@ -791,6 +791,20 @@ def _zone_factor(k: _Knots, gr: _Grid) -> np.ndarray:
     return np.maximum(vz, 1e-3)
 
 
+def _feed2_at(k: _Knots, s: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """Squared feed bound of segment seg at path positions s (the V of `_feed2_grid`)."""
+    f2 = k.feed[seg] ** 2
+    fe = k.feed_end[seg]
+    v = np.flatnonzero(fe > k.feed[seg])
+    if v.size:
+        sv = seg[v]
+        s0, s1 = k.s[sv - 1], k.s[sv]
+        u = np.clip(np.abs(s[v] - 0.5 * (s0 + s1)) / (0.5 * np.maximum(s1 - s0, 1e-12)), 0.0, 1.0)
+        vm = 2.0 * k.feed[sv] - fe[v]
+        f2[v] = vm * vm + (fe[v] * fe[v] - vm * vm) * u
+    return f2
+
+
 def _feed2_grid(k: _Knots, gr: _Grid) -> np.ndarray:
     """Squared feed bound at every grid point: the segment's feed, or on a segment with a
     higher end speed v_e (feed_end) a V in v^2 from v_e at both ends to v_m = 2 feed - v_e in
@@ -798,16 +812,14 @@ def _feed2_grid(k: _Knots, gr: _Grid) -> np.ndarray:
     mean of v_e and v_m each, so the whole move at the bound takes L / feed, the time the
     reduction gave it, while its neighbours slow down only to v_e."""
     seg = gr.seg
-    f2 = k.feed[seg] ** 2
+    f2 = _feed2_at(k, gr.s, seg)
     fe = k.feed_end[seg]
     v = np.flatnonzero(fe > k.feed[seg])
     if v.size:
         sv = seg[v]
         s0, s1 = k.s[sv - 1], k.s[sv]
         half = 0.5 * np.maximum(s1 - s0, 1e-12)
-        u = np.clip(np.abs(gr.s[v] - 0.5 * (s0 + s1)) / half, 0.0, 1.0)
         vm = 2.0 * k.feed[sv] - fe[v]
-        f2[v] = vm * vm + (fe[v] * fe[v] - vm * vm) * u
         # x is linear between grid points: across an interval that holds the middle without
         # a grid point there it would cut above the V (the move faster than its time); both
         # ends of that interval take the V's bottom instead
@@ -1019,7 +1031,9 @@ def _dips(k: _Knots, gr: _Grid, sol: dict, tcp_acc: float):
     motion end (where the robot stands), dips are the rest (chained travels only split them)."""
     v = sol["v"]
     iv = np.flatnonzero(gr.has_iv & k.ext[gr.seg])
-    feed = k.feed[gr.seg[iv]]
+    # the interval's feed: its segment's, or on a slowed move's V the higher of its ends' bounds
+    sg = gr.seg[iv]
+    feed = np.sqrt(np.maximum(_feed2_at(k, gr.s[iv], sg), _feed2_at(k, gr.s[iv + 1], sg)))
     lo = np.minimum(v[iv], v[iv + 1])
     slow = lo < (1.0 - SPEED_TOL) * feed
     # regions of consecutive slow extruding intervals inside one motion

@@ -72,6 +72,11 @@ def test_plan_meets_tilt_reach_and_speed(example_plan):
     top = np.zeros(layer.max() + 1)
     np.maximum.at(top, layer[ext], t["v"][ext])
     steady &= t["v"][1:] >= top[layer[1:]] - 1e-3
+    # ... a short move slowed to last the minimum (20 ms) dips in its middle from the speed its
+    # ends share: its mean speed is its length over 20 ms, below that
+    dipped = steady & (np.abs(dt - 0.02) < 2e-6) & (seg_v < t["v"][1:] * 0.99)
+    assert dipped.any() and (dt[dipped] >= 0.02 - 1e-6).all()
+    steady &= ~dipped
     assert steady.sum() > 1000
     assert np.allclose(seg_v[steady], t["v"][1:][steady], rtol=0.01, atol=0.01)
     # joints: inside the limits with the margin, |q5| above the wrist margin while extruding
@@ -386,7 +391,12 @@ def test_extrusion_never_runs_faster_than_its_feed():
     mean_v = seg / np.diff(tr.t_s)
     ext = tr.extrude[1:]
     assert (mean_v[ext] <= tr.feed_m_s[1:][ext] * 1.02).all()
-    assert (tr.v_m_s[tr.extrude] <= tr.feed_m_s[tr.extrude] * 1.02).all()
+    # a move slowed to the minimum may enter and leave faster than its mean (feed_end_m_s),
+    # never faster than the G-code's feed of the line it ends on
+    allowed = np.maximum(tr.feed_m_s, tr.feed_end_m_s if tr.feed_end_m_s is not None else 0.0)
+    assert (tr.v_m_s[tr.extrude] <= allowed[tr.extrude] * 1.02).all()
+    gcode = res.toolpath.feed_mm_s[tr.source_row[tr.extrude]] * 1e-3
+    assert (allowed[tr.extrude] <= gcode * (1 + 1e-9)).all()
     assert res.timing.max_overspeed <= 0.02
 
 

@@ -9,11 +9,16 @@ the same stretch resampled into 1.2 mm chords stays 0.011 mm off the curve and r
 A stretch is a chain of consecutive moves inside one run that holds a short move (the short
 moves and one neighbouring move on either side no longer than three shortest moves), joined
 where the kept target between two moves may go (`reduce._interior`): whole, and in pieces of
-about eight moves. Two fits are tried, and of every stretch the accepted polyline that takes
-least time is kept (a whole chain's where it beats the best of its pieces):
+about eight moves. Three fits are tried, and of every stretch the accepted polyline that takes
+least time is kept (a whole chain's where it beats the best of its pieces; the time estimated
+with the robot's limits where they are given, `polyline_time`, else the moves' lengths over
+the feed, each at least min_move_s):
 - the chord fit with vertices off the path (planner/chord_fit.py, on pieces and whole chains,
   from their start and from their end): each move as long as a line can hold the original
   points;
+- the search over vertex places (`chord_fit.fit_chains_dp`, on whole chains without a turn
+  over 30 deg where the best fit so far still loses 0.25 min_move_s to the minimum): the
+  polyline of least cost over places along and across the path;
 - equal steps (on pieces): the original polyline (every row of the orient stage, not only the
   kept ones) resampled at n equal steps of arc length, n the fewest that give moves of at
   least `min_move_s` at the stretch's feed, then one more at a time, then by bisection up to

@@ -319,7 +319,7 @@ def fit_chains(xyz, quat, cs, seg, cum_e, e_per_m, ia, ib, off, tol, ori_tol, ra
 
 
 _DP_PLACES = 10         # places a vertex may take along the path per needed move length
-_DP_OFFSETS = np.array([-1.0, 0.0, 1.0])   # ... and across the path, x reach
+_DP_OFFSETS = np.array([-1.0, -0.5, 0.0])   # ... and across the path, x reach
 _DP_SHORTEST = 0.6      # moves shorter than this share of the needed length only to the end
 _DP_LONGEST = 4.0       # ... nor longer than this many (a chain's straight neighbours: 3)
 _DP_STOP = 4            # places that hold no line, one after the other, end a vertex's search

@@ -17,8 +17,9 @@ tolerance). The chain's last vertex is its end (a kept target) as it stands. Gre
 per chain: linear in the points for the bounded number of points a move spans.
 
 `fit_chains_dp` searches instead of choosing greedily: vertices at the original points and at
-places every 1/10 of the length a move needs along the path between, each on the path or `reach` to either side of it across the
-curve, and the polyline of least cost (each move counted at least that length) over lines that
+places every 1/10 of the length a move needs along the path between, each on the path or half
+or all of `reach` outside the curve (the polyline within a band holds longest chords with its
+vertices outside and its chords' middles inside), and the polyline of least cost (each move counted at least that length) over lines that
 hold the points from one place to a later one, a shortest path in path order. The greedy
 takes each move as far as it goes and then meets the chain's end, or a tight spot, with short
 ones; the search spreads the length (on a clean 3.2 mm curve at 50 mm/s: 17 moves of 0.9 mm
@@ -319,7 +320,7 @@ def fit_chains(xyz, quat, cs, seg, cum_e, e_per_m, ia, ib, off, tol, ori_tol, ra
 
 
 _DP_PLACES = 10         # places a vertex may take along the path per needed move length
-_DP_OFFSETS = np.array([-1.0, -0.5, 0.0])   # ... and across the path, x reach
+_DP_OFFSETS = np.array([-1.0, -0.5, 0.0])   # ... and across it, x reach (- outside)
 _DP_SHORTEST = 0.6      # moves shorter than this share of the needed length only to the end
 _DP_LONGEST = 4.0       # ... nor longer than this many (a chain's straight neighbours: 3)
 _DP_STOP = 4            # places that hold no line, one after the other, end a vertex's search

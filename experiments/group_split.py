@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from move_time import _moves  # noqa: E402
+from move_time import _moves, rate_groups  # noqa: E402
 
 from planner.collision import CollisionOptions  # noqa: E402
 from planner.pipeline import PlanOptions, plan_gcode  # noqa: E402
@@ -31,23 +31,8 @@ from planner.reduce import E_RESOLUTION_MM, ReduceOptions  # noqa: E402
 
 def _groups(base, path_tol_m: float, rate_tol: float):
     """The base plan's moves, split into groups as `move_time.lower_bound` does."""
-    m, L, _, run = _moves(base)
-    f = np.asarray(base.feed_m_s, float)[m]
-    e = np.asarray(base.e_per_m, float)[m]
-    same = np.zeros(m.size, bool)
-    same[1:] = (m[1:] == m[:-1] + 1) & (run[m[1:]] == run[m[:-1]])
-    band = rate_tol * np.abs(e) + E_RESOLUTION_MM / np.maximum(L, 1e-12)
-    jump = np.zeros(m.size, bool)
-    jump[1:] = np.abs(e[1:] - e[:-1]) > band[1:] + band[:-1]
-    jump[1:] &= (L[1:] >= path_tol_m) & (L[:-1] >= path_tol_m)
-    d = base.xyz_m[m] - base.xyz_m[m - 1]
-    cosang = np.einsum("ij,ij->i", d[1:], d[:-1]) / np.maximum(L[1:] * L[:-1], 1e-30)
-    turn = np.zeros(m.size)
-    turn[1:] = np.where(same[1:], np.arccos(np.clip(cosang, -1, 1)), 0.0)
-    sharp = np.zeros(m.size, bool)
-    sharp[1:] = (turn[1:] >= np.radians(45)) & (
-        np.minimum(L[1:], L[:-1]) * np.sin(np.minimum(turn[1:], np.pi / 2)) > path_tol_m)
-    return m, L, f, e, np.cumsum(~same | jump | sharp) - 1
+    m, L, f, e, _, _, _, _, new = rate_groups(base, path_tol_m, rate_tol, E_RESOLUTION_MM)
+    return m, L, f, e, np.cumsum(new) - 1
 
 
 def split_reasons(base, reduced, min_s: float, path_tol_m: float, rate_tol: float) -> dict:

@@ -265,8 +265,10 @@ def time_breakdown(base, reduced, min_s: float) -> dict:
     }
 
 
-def lower_bound(base, min_s: float, path_tol_m: float, rate_tol: float,
-                e_resolution_mm: float = 1e-5, with_ends: bool = False) -> dict:
+def rate_groups(base, path_tol_m: float, rate_tol: float, e_resolution_mm: float = 1e-5):
+    """The base plan's extruding moves split where no move of any program within the rules
+    can pass (`lower_bound`): (m, L, f, e, same, turn, jump, sharp, new), new marking the
+    first move of each group."""
     m, L, _, run = _moves(base)
     f = np.asarray(base.feed_m_s, float)[m]
     e = np.asarray(base.e_per_m, float)[m]
@@ -289,7 +291,13 @@ def lower_bound(base, min_s: float, path_tol_m: float, rate_tol: float,
     sharp = np.zeros(m.size, bool)
     sharp[1:] = (turn[1:] >= np.radians(45)) & (
         np.minimum(L[1:], L[:-1]) * np.sin(np.minimum(turn[1:], np.pi / 2)) > path_tol_m)
-    new = ~same | jump | sharp
+    return m, L, f, e, same, turn, jump, sharp, ~same | jump | sharp
+
+
+def lower_bound(base, min_s: float, path_tol_m: float, rate_tol: float,
+                e_resolution_mm: float = 1e-5, with_ends: bool = False) -> dict:
+    m, L, f, e, same, turn, jump, sharp, new = rate_groups(base, path_tol_m, rate_tol,
+                                                           e_resolution_mm)
     # curvature: turn / mean adjacent length, on gentle turns of segments shorter than a
     # shortest move at the feed (a long straight line has no curve)
     mean_len = np.zeros(m.size)

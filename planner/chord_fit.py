@@ -188,11 +188,7 @@ def _holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, wp, qb, s_en
     for k in range(k0, r):
         if cs[k] <= sw or cs[k] >= s_end:
             continue
-        p0, p1, p2 = xyz[k, 0] - w[0], xyz[k, 1] - w[1], xyz[k, 2] - w[2]
-        t = (p0 * dv[0] + p1 * dv[1] + p2 * dv[2]) / dd
-        t = min(1.0, max(0.0, t))
-        q0, q1, q2 = p0 - t * dv[0], p1 - t * dv[1], p2 - t * dv[2]
-        if q0 * q0 + q1 * q1 + q2 * q2 > tol2:
+        if _along(xyz, k, w, dv, dd)[1] > tol2:
             return False
     # filament per m of the line (what the original path lays between its ends) against every
     # original segment it spans
@@ -208,12 +204,19 @@ def _holds(xyz, quat, cs, seg, cum_e, e_per_m, k0, w, qw, sw, r, f, wp, qb, s_en
     for k in range(k0, r):
         if cs[k] <= sw or cs[k] >= s_end:
             continue
-        p0, p1, p2 = xyz[k, 0] - w[0], xyz[k, 1] - w[1], xyz[k, 2] - w[2]
-        t = (p0 * dv[0] + p1 * dv[1] + p2 * dv[2]) / dd
-        t = min(1.0, max(0.0, t))
-        if _axis_off(quat[k], qw, qb, t) > ori_tol:
+        if _axis_off(quat[k], qw, qb, _along(xyz, k, w, dv, dd)[0]) > ori_tol:
             return False
     return True
+
+
+@njit(cache=True, error_model="numpy")
+def _along(xyz, k, w, dv, dd):
+    """Point k against the line from w along dv (dd = |dv|^2): the fraction of its nearest
+    point on the line (clamped to the line) and its squared distance from it."""
+    p0, p1, p2 = xyz[k, 0] - w[0], xyz[k, 1] - w[1], xyz[k, 2] - w[2]
+    t = min(1.0, max(0.0, (p0 * dv[0] + p1 * dv[1] + p2 * dv[2]) / dd))
+    q0, q1, q2 = p0 - t * dv[0], p1 - t * dv[1], p2 - t * dv[2]
+    return t, q0 * q0 + q1 * q1 + q2 * q2
 
 
 @njit(cache=True, error_model="numpy")

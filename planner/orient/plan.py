@@ -235,9 +235,9 @@ def _on_workers(client, cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarr
     if not bad.any():
         return
     workers = max(1, len(client.scheduler_info().get("workers", {})))
-    # a few pieces per worker, so that one long hard run does not leave the others idle
+    # several pieces per worker, so that one long hard piece does not leave the others idle
     share = np.cumsum(bad) / bad.sum()
-    piece_of_run = np.minimum((share * 4 * workers - 1e-9).astype(np.int64), 4 * workers - 1)
+    piece_of_run = np.minimum((share * 8 * workers - 1e-9).astype(np.int64), 8 * workers - 1)
     pieces = []
     for k in np.unique(piece_of_run[bad > 0]):
         runs = np.flatnonzero(piece_of_run == k)

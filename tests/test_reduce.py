@@ -476,3 +476,97 @@ def test_the_chord_fit_read_from_the_end_gives_its_vertices_in_path_order():
         assert np.linalg.norm(xyz - on, axis=1).max() <= 0.02e-3
         # and off it: the curve is fit through the middle of its band
         assert np.linalg.norm(xyz - on, axis=1).max() > 0.005e-3
+
+
+def test_the_refit_time_estimate_sees_the_joints_corner_as_the_timing_stage_does():
+    """The refit chooses between polylines by their estimated time (`polyline_time`): at a
+    vertex where the joints turn the blend's joint acceleration bounds the speed, which the
+    length over the feed does not show. On a gantry (joints = TCP x, y, z) an L of two 10 mm
+    moves at 100 mm/s: the estimate comes within 10 % of the timing stage's plan and below it,
+    and well above the 0.2 s at the feed."""
+    from planner.refit import MoveLimits, polyline_time
+    from planner.timing import TimingLimits, time_trajectory
+    pts = np.array([[0.0, 0, 0], [10e-3, 0, 0], [10e-3, 10e-3, 0]])
+    tr = _traj([pts], feed=0.1)
+    q = np.hstack((pts, np.zeros((3, 3))))
+    tr = Trajectory(**{**tr.__dict__, "q_rad": q})
+    vel, acc = np.full(6, 1.0), np.full(6, 1.0)
+    timed, rep = time_trajectory(tr, TimingLimits(vel_rad_s=vel, acc_rad_s2=acc,
+                                                  tcp_acc_m_s2=2.0))
+    lim = MoveLimits(vel, acc, 2.0, 1e-3)
+    nan = (np.full((1, 6), np.nan), np.full((1, 3), np.nan))      # stands at both ends
+    est = polyline_time(q, pts, np.array([0]), np.array([2]), np.full(2, 0.1), nan, nan, lim,
+                        0.02)[0]
+    assert est == pytest.approx(rep.cycle_s, rel=0.1) and est <= rep.cycle_s
+    assert est > 0.2 * 1.2
+    # straight on, the same two moves take the trapezoid's time at the joints' 1 m/s^2 (below
+    # the TCP's 2): 0.1 s up, 0.1 s down, the rest at 100 mm/s
+    line = np.array([[0.0, 0, 0], [10e-3, 0, 0], [20e-3, 0, 0]])
+    ql = np.hstack((line, np.zeros((3, 3))))
+    t_line = polyline_time(ql, line, np.array([0]), np.array([2]), np.full(2, 0.1), nan, nan,
+                           MoveLimits(vel, acc, 2.0, 1e-3), 0.02)[0]
+    assert t_line == pytest.approx(0.2 + (20e-3 - 2 * 0.1 ** 2 / 2) / 0.1)
+
+
+def test_a_slowed_move_dips_in_its_middle_and_its_neighbours_keep_their_speed():
+    """A 0.4 mm move between two 10 mm lines at 50 mm/s that cannot merge (its filament per mm
+    differs) is slowed to last 20 ms: its mean speed 20 mm/s. Entering and leaving it at
+    20 + a 20 ms / 4 = 30 mm/s (a = 2 m/s^2) and dipping to 10 mm/s in its middle it still
+    takes 20 ms in the timed plan, the lines brake to 30 mm/s instead of 20 and the run takes
+    less time than with the cap on the whole move."""
+    from planner.refit import MoveLimits
+    from planner.timing import TimingLimits, time_trajectory
+    x = np.array([0.0, 10.0, 10.4, 20.4]) * 1e-3
+    pts = np.stack([x, np.zeros(4), np.zeros(4)], 1)
+    tr = _traj([pts], feed=0.05, e_rates=[np.array([33.0, 33.0, 40.0, 33.0])])
+    tr = Trajectory(**{**tr.__dict__, "q_rad": np.hstack((pts, np.zeros((4, 3))))})
+    vel, acc = np.full(6, 1.0), np.full(6, 10.0)
+    out, rep = reduce_points(tr, fk=_gantry_fk, motion=MoveLimits(vel, acc, 2.0, 1e-3))
+    assert len(out) == 4 and rep.short_moves_slowed == 1
+    assert out.feed_m_s[2] == pytest.approx(0.02)
+    assert out.feed_end_m_s[2] == pytest.approx(0.03)
+    assert out.feed_end_m_s[[1, 3]].max() == 0.0
+    lim = TimingLimits(vel_rad_s=vel, acc_rad_s2=acc, tcp_acc_m_s2=2.0)
+    dip, r_dip = time_trajectory(out, lim)
+    flat, r_flat = time_trajectory(replace(out, feed_end_m_s=None), lim)
+    assert dip.t_s[2] - dip.t_s[1] >= 0.02 * (1 - 1e-6)
+    assert flat.t_s[2] - flat.t_s[1] >= 0.02 * (1 - 1e-6)
+    assert dip.v_m_s[1] == pytest.approx(0.03, rel=1e-3)
+    assert flat.v_m_s[1] == pytest.approx(0.02, rel=1e-3)
+    # braking from 50 to 30 mm/s and back instead of to 20: (30^2 - 20^2) / 50 / a less path
+    # under the feed on each side, about 4 ms saved
+    assert r_flat.cycle_s - r_dip.cycle_s > 0.003
+
+
+def test_the_search_over_vertex_places_fits_a_noisy_curve_with_fewer_short_moves():
+    """A curve like the Cura print's: radius 3.2 mm, 0.55 mm chords, points wandering 4 um off
+    it; at 50 mm/s a 20 ms move needs 1.0 mm, more than any polyline within 0.02 mm allows
+    there (1.0 mm with vertices 0.019 mm outside), so the fewest moves win. The shortest-path
+    fit over vertex places (`fit_chains_dp`) takes fewer moves than the greedy fit from the
+    start (17 against 18: the greedy's 0.83 mm chords against 0.9 mm) and loses less time to
+    the minimum, every original point within the tolerance of its polyline and every vertex
+    within it of the original path."""
+    from planner.reduce import _Path
+    from planner.refit import _chord_fit
+    R, step, tol, need = 3.2e-3, 0.55e-3, 0.02e-3, 1.0e-3
+    ang = np.arange(0, 1.5 * np.pi, step / R)
+    rng = np.random.default_rng(7)
+    rad = R + rng.uniform(-4e-6, 4e-6, ang.size)
+    arc = np.stack([rad * np.cos(ang), rad * np.sin(ang), np.zeros_like(ang)], 1)
+    p = _Path(_traj([arc], feed=0.05), short_m=tol)
+    cs = np.cumsum(p.seg)
+    ia, ib = np.array([0]), np.array([len(arc) - 1])
+
+    def lost(n, xyz):
+        v = np.vstack((arc[0], xyz, arc[-1]))
+        chord = np.linalg.norm(np.diff(v, axis=0), axis=1)
+        assert chord.size == n[0]
+        assert _dist_to_polyline(arc, v).max() <= tol * (1 + 1e-9)
+        assert _dist_to_polyline(v, arc).max() <= tol * (1 + 1e-9)
+        return np.maximum(0.0, 0.02 - chord / 0.05).sum()
+    n_g, _, x_g = _chord_fit(p, cs, ia, ib, tol, np.radians(0.2), 0.01, 1e-5, 0)
+    n_d, g_d, x_d = _chord_fit(p, cs, ia, ib, tol, np.radians(0.2), 0.01, 1e-5, -1,
+                               need_m=np.array([need]))
+    assert n_d[0] > 0 and np.all(np.diff(g_d) > 0)
+    assert n_d[0] < n_g[0]
+    assert lost(n_d, x_d) < 0.8 * lost(n_g, x_g)

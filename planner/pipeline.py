@@ -271,9 +271,9 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
         traj, _ = primes_as_standstill(traj, tp)     # primes written as nanometre moves
         stand = dwell.standing_seconds(tp, traj)     # G4 dwells: where the robot stands
         traj = dwell.split_runs(traj, stand)
-        lim = timing_setup(cell, opts)[0]
-        motion = MoveLimits(lim.vel_rad_s * lim.vel_scale, lim.acc_rad_s2, lim.tcp_acc_m_s2,
-                            lim.blend_radius_m)
+        limits, travel = timing_setup(cell, opts)
+        motion = MoveLimits(limits.vel_rad_s * limits.vel_scale, limits.acc_rad_s2,
+                            limits.tcp_acc_m_s2, limits.blend_radius_m)
         traj, reduction = reduce_points(traj, opts.reduce, fk=lambda q: tcp_fk(cell, q),
                                         motion=motion)
         stage_s["reduce"] = time.perf_counter() - t
@@ -283,7 +283,6 @@ def plan_gcode(gcode: str | Path, opts: PlanOptions = PlanOptions(),
 
     if orep.unreachable_count == 0 and crep.unresolved_count == 0:
         t = time.perf_counter()
-        limits, travel = timing_setup(cell, opts)
         firmware_mm = travel.retract_mm         # stands for a G10's length (not in the file)
         travel = _gcode_retraction(traj, tp, travel)
         try:

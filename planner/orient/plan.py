@@ -64,9 +64,13 @@ def attempt(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.nd
             group: np.ndarray, strategy: Strategy = Strategy()) -> RunPlan:
     """axis -> spin and branch -> joints -> repair for a set of whole runs."""
     plan, axis = fast_path(cell, opts, lim, xyz_mm, n, group, strategy)
-    if strategy.repair and opts.refine and opts.method == "optimize":
+    if _repairs(opts, strategy):
         plan = repaired(cell, opts, lim, xyz_mm, group, plan, axis, strategy.repair_grow)
     return plan
+
+
+def _repairs(opts: OrientOptions, strategy: Strategy) -> bool:
+    return strategy.repair and opts.refine and opts.method == "optimize"
 
 
 def fast_path(cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarray, n: np.ndarray,
@@ -228,7 +232,7 @@ def _on_workers(client, cell, opts: OrientOptions, lim: Limits, xyz_mm: np.ndarr
         plan.put(np.arange(a, b), out)
         plan.stations += out.stations
         axis[a:b] = ax
-    if not (opts.refine and opts.method == "optimize"):
+    if not _repairs(opts, strategy):
         return
     starts, lengths = group_bounds(group)
     bad = np.add.reduceat((plan.slack < opts.refine_below_deg).astype(np.int64), starts)
